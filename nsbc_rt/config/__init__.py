@@ -1,0 +1,366 @@
+"""The one configuration loader: TOML files validated into frozen dataclasses.
+
+Every section is read through :class:`~nsbc_rt.config.section.Section`, which
+rejects unknown keys and impossible values with a
+:class:`~nsbc_rt.errors.ConfigError` that names the key and the file.
+Nothing here runs in the real-time loop.
+
+Layout of a config file (see ``configs/paper-sim.toml`` for a complete one)::
+
+    [loop]        sample_rate_hz
+    [system]      identified linear parameters of table + specimen (eq 20-21)
+    [[system.storey]]
+    [models.NAME] linear models for the controller (physical or transfer function)
+    [controller]  F_sigma band and order, optional error feedback
+    [plant]       the simulated plant (nonlinear extras, noise, integration step)
+    [plant.friction], [[plant.storey]]
+    [plant.faults]  sensor faults the simulated plant injects (all off by default)
+    [reference]   window, taper and padding of the reference record
+    [metrics]     band of S_f
+    [[simulate.case]]  controller/model pairs that `nsbc-rt simulate` runs
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from nsbc_rt.config.plant import (
+    FAULT_CHANNELS,
+    FAULT_TIME_BASES,
+    GRAVITY_MPS2,
+    FaultInjection,
+    FrictionConfig,
+    PlantConfig,
+    StoreySpring,
+    parse_plant,
+)
+from nsbc_rt.config.section import Section, band
+from nsbc_rt.config.service import DaemonConfig, RealtimeConfig, parse_daemon, parse_realtime
+from nsbc_rt.errors import ConfigError
+
+__all__ = [
+    "FAULT_CHANNELS", "FAULT_TIME_BASES", "GRAVITY_MPS2", "CaseConfig", "Config",
+    "ControllerConfig", "DaemonConfig", "FaultInjection", "FrictionConfig", "MetricsConfig",
+    "ModelSpec", "PhysicalModelSpec", "PlantConfig", "RealtimeConfig", "ReferenceConfig",
+    "Storey", "StoreySpring", "SystemParams", "TransferFunctionModelSpec", "load_config",
+    "parse_config",
+]
+
+
+# --------------------------------------------------------------------------- dataclasses
+@dataclass(frozen=True)
+class Storey:
+    """Linear (stick-state) parameters of one storey of the superstructure."""
+
+    mass_kg: float
+    damping_Ns_per_m: float
+    stiffness_N_per_m: float
+
+
+@dataclass(frozen=True)
+class SystemParams:
+    """Linear parameters of the table carrying a sliding structure (eq 8, 20).
+
+    Attributes
+    ----------
+    table_mass_kg, table_damping_Ns_per_m, table_stiffness_N_per_m
+        m0 [kg], c0 [N s/m], k0 [N/m] of the table in closed loop with its own
+        displacement controller (eq 6-8).
+    delay_s
+        Pure delay tau of the table [s].
+    sliding_mass_kg
+        m1 [kg].
+    storeys
+        Storeys 2..N+1 from the bottom up.
+    """
+
+    table_mass_kg: float
+    table_damping_Ns_per_m: float
+    table_stiffness_N_per_m: float
+    delay_s: float
+    sliding_mass_kg: float
+    storeys: tuple[Storey, ...]
+
+    @property
+    def specimen_mass_kg(self) -> float:
+        """Total mass on the sliding interface, m1 + m2 + ... [kg]."""
+        return self.sliding_mass_kg + sum(s.mass_kg for s in self.storeys)
+
+
+@dataclass(frozen=True)
+class PhysicalModelSpec:
+    """A linear model built from physical parameters (eq 20-21, 26).
+
+    ``damping_scale`` and ``stiffness_scale`` multiply the table's c0 and k0
+    (Linear Model 1.5 of the paper: both 1.5).
+    """
+
+    name: str
+    system: SystemParams
+    damping_scale: float = 1.0
+    stiffness_scale: float = 1.0
+    delay_s: float = 0.004
+
+
+@dataclass(frozen=True)
+class TransferFunctionModelSpec:
+    """A linear model given as G0d(s) = num(s)/den(s) coefficients (eq 28)."""
+
+    name: str
+    num: tuple[float, ...]
+    den: tuple[float, ...]
+    delay_s: float = 0.004
+
+
+ModelSpec = PhysicalModelSpec | TransferFunctionModelSpec
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """NSBC controller settings (eq 13-15).
+
+    Attributes
+    ----------
+    filter_band_hz
+        Pass band of the Butterworth band-pass F_sigma [Hz].
+    filter_order
+        Order N given to ``scipy.signal.butter`` (2 -> 4 poles, numerator ~ s^N).
+    error_feedback_gain
+        Optional error feedback K_e = gain * F_sigma / G0a acting on
+        e = reference accel - table accel; 0 is the paper's NSBC.
+    """
+
+    filter_band_hz: tuple[float, float] = (0.2, 20.0)
+    filter_order: int = 2
+    error_feedback_gain: float = 0.0
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """How a record is turned into the reference (window, taper, padding)."""
+
+    window_s: tuple[float, float | None] = (0.0, None)
+    taper_s: float = 0.5
+    pad_before_s: float = 0.5
+    pad_after_s: float = 3.0
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """Band over which S_f compares Fourier amplitude spectra (eq 25) [Hz]."""
+
+    band_hz: tuple[float, float] = (0.1, 20.0)
+
+
+@dataclass(frozen=True)
+class CaseConfig:
+    """One controller/model pair run by ``nsbc-rt simulate``."""
+
+    controller: str
+    model: str
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole validated configuration file."""
+
+    path: str
+    sample_rate_hz: float
+    system: SystemParams
+    models: Mapping[str, ModelSpec]
+    controller: ControllerConfig
+    plant: PlantConfig
+    reference: ReferenceConfig
+    metrics: MetricsConfig
+    cases: tuple[CaseConfig, ...]
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    safety: Any = None
+
+    def model(self, name: str) -> ModelSpec:
+        """The model called ``name``; a :class:`ConfigError` if there is none."""
+        try:
+            return self.models[name]
+        except KeyError:
+            known = ", ".join(self.models) or "none"
+            raise ConfigError(
+                f"no model named {name!r} (models: {known})", file=self.path, key="models"
+            ) from None
+
+
+CONTROLLER_MODES = ("ibc", "nsbc")
+
+
+def _storeys(section: Section) -> tuple[Storey, ...]:
+    storeys = []
+    for sub in section.subs("storey"):
+        storeys.append(Storey(
+            mass_kg=sub.positive("mass_kg"),
+            damping_Ns_per_m=sub.non_negative("damping_Ns_per_m"),
+            stiffness_N_per_m=sub.positive("stiffness_N_per_m"),
+        ))
+        sub.finish()
+    return tuple(storeys)
+
+
+def _system(section: Section) -> SystemParams:
+    system = SystemParams(
+        table_mass_kg=section.positive("table_mass_kg"),
+        table_damping_Ns_per_m=section.non_negative("table_damping_Ns_per_m"),
+        table_stiffness_N_per_m=section.positive("table_stiffness_N_per_m"),
+        delay_s=section.number("delay_s", 0.004, check=lambda v: 0 < v < 1.0,
+                               what="> 0 s and < 1 s"),
+        sliding_mass_kg=section.positive("sliding_mass_kg"),
+        storeys=_storeys(section),
+    )
+    section.finish()
+    return system
+
+
+def _model(name: str, section: Section, system: SystemParams | None) -> ModelSpec:
+    kind = section.string("kind", "physical", choices=("physical", "transfer_function"))
+    delay = section.number("delay_s", system.delay_s if system else 0.004,
+                           check=lambda v: 0 < v < 1.0, what="> 0 s and < 1 s")
+    if kind == "transfer_function":
+        num = section.numbers("num")
+        den = section.numbers("den")
+        if not num or not den or den[0] == 0:
+            raise section.error("den", "must have a non-zero leading coefficient")
+        spec: ModelSpec = TransferFunctionModelSpec(name, num, den, delay)
+    else:
+        if system is None:
+            raise section.error("kind", "a physical model needs a [system] section")
+        scale = section.positive("table_scale", 1.0)
+        spec = PhysicalModelSpec(
+            name=name,
+            system=system,
+            damping_scale=section.positive("damping_scale", scale),
+            stiffness_scale=section.positive("stiffness_scale", scale),
+            delay_s=delay,
+        )
+    section.finish()
+    return spec
+
+
+def _reference(section: Section) -> ReferenceConfig:
+    window = section.raw("window_s", [0.0])
+    if not isinstance(window, list) or not 1 <= len(window) <= 2:
+        raise section.error("window_s", "must be [start] or [start, end] in seconds")
+    start = window[0]
+    if isinstance(start, bool) or not isinstance(start, int | float) or start < 0:
+        raise section.error("window_s", f"start must be a number >= 0, not {start!r}")
+    end = window[1] if len(window) == 2 else None
+    if end is not None and (isinstance(end, bool) or not isinstance(end, int | float)
+                            or end <= start):
+        raise section.error("window_s", f"end must be a number > start, not {end!r}")
+    ref = ReferenceConfig(
+        window_s=(float(start), None if end is None else float(end)),
+        taper_s=section.non_negative("taper_s", 0.5),
+        pad_before_s=section.non_negative("pad_before_s", 0.5),
+        pad_after_s=section.non_negative("pad_after_s", 3.0),
+    )
+    section.finish()
+    return ref
+
+
+def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
+    """Validate a parsed TOML document into a :class:`Config`.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key and the file, for any unknown key or impossible value.
+    """
+    top = Section(data, "", path)
+    loop = top.sub("loop", {})
+    fs = loop.number("sample_rate_hz", 1000.0, check=lambda v: 100 <= v <= 50_000,
+                     what="between 100 and 50000 Hz")
+    loop.finish()
+    nyquist = fs / 2.0
+
+    system = _system(top.sub("system")) if "system" in data else None
+    top.used.add("system")
+
+    models_section = top.sub("models", {})
+    models: dict[str, ModelSpec] = {}
+    for name in list(models_section.data):
+        models[name] = _model(name, models_section.sub(name), system)
+    models_section.finish()
+
+    ctl = top.sub("controller", {})
+    controller = ControllerConfig(
+        filter_band_hz=band(ctl, "filter_band_hz", (0.2, 20.0), nyquist),
+        filter_order=ctl.integer("filter_order", 2, minimum=1),
+        error_feedback_gain=ctl.number("error_feedback_gain", 0.0,
+                                       check=lambda v: 0 <= v <= 1, what="in [0, 1]"),
+    )
+    ctl.finish()
+
+    plant = parse_plant(top.sub("plant", {}), system, fs)
+    reference = _reference(top.sub("reference", {}))
+
+    met = top.sub("metrics", {})
+    metrics = MetricsConfig(band_hz=band(met, "band_hz", (0.1, 20.0), nyquist))
+    met.finish()
+
+    realtime = parse_realtime(top.sub("realtime", {}))
+    daemon = parse_daemon(top.sub("daemon", {}))
+
+    from nsbc_rt.rt.supervisor import limits_from_mapping
+
+    safety = limits_from_mapping(top.raw("safety", {}), path, "safety")
+
+    sim = top.sub("simulate", {})
+    cases = []
+    for sub in sim.subs("case"):
+        case = CaseConfig(
+            controller=sub.string("controller", choices=CONTROLLER_MODES),
+            model=sub.string("model"),
+        )
+        if case.model not in models:
+            raise sub.error("model", f"names no model in [models] ({', '.join(models)})")
+        cases.append(case)
+        sub.finish()
+    sim.finish()
+    top.finish()
+
+    if system is None:
+        raise ConfigError("a [system] section is required", file=path, key="system")
+    return Config(
+        path=path,
+        sample_rate_hz=fs,
+        system=system,
+        models=models,
+        controller=controller,
+        plant=plant,
+        reference=reference,
+        metrics=metrics,
+        cases=tuple(cases),
+        realtime=realtime,
+        daemon=daemon,
+        safety=safety,
+    )
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML config file.
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, is not TOML, or fails validation.
+    """
+    path = Path(path)
+    try:
+        text = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config: {exc.strerror}", file=str(path)) from exc
+    try:
+        data = tomllib.loads(text.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"not valid TOML: {exc}", file=str(path)) from exc
+    return parse_config(data, str(path))

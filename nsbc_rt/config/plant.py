@@ -1,0 +1,240 @@
+"""``[plant]``: the simulated plant, its friction, storey springs and injected faults.
+
+Not real-time: validated once into frozen dataclasses.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from nsbc_rt.config.section import Section
+
+if TYPE_CHECKING:
+    from nsbc_rt.config import SystemParams
+
+#: standard gravity [m/s^2]
+GRAVITY_MPS2 = 9.80665
+
+
+@dataclass(frozen=True)
+class FrictionConfig:
+    """Sliding interface of the simulated plant (eq 2-5, 24, Karnopp model)."""
+
+    enabled: bool = True
+    mu_max: float = 0.22
+    mu_min: float = 0.15
+    gamma_s_per_m: float = 20.0
+    eps_v_mps: float = 0.001
+    gravity_mps2: float = GRAVITY_MPS2
+
+
+@dataclass(frozen=True)
+class StoreySpring:
+    """Restoring force law of one storey in the simulated plant (eq 23).
+
+    ``kind`` is ``"linear"`` or ``"trilinear"``; for trilinear,
+    ``elastic_limits_m`` = (Delta_1, Delta_2) [m] and ``stiffness_ratios`` =
+    (r_1, r_2).
+    """
+
+    kind: str = "linear"
+    elastic_limits_m: tuple[float, float] = (math.inf, math.inf)
+    stiffness_ratios: tuple[float, float] = (1.0, 1.0)
+
+
+#: channels a sensor fault can act on (``[plant.faults] *_channel``)
+FAULT_CHANNELS = ("both", "accel", "disp")
+#: what the times of ``[plant.faults]`` count from
+FAULT_TIME_BASES = ("run", "driver")
+
+
+@dataclass(frozen=True)
+class FaultInjection:
+    """Sensor faults the simulated plant injects (``[plant.faults]``); all off by default.
+
+    Each fault starts at ``*_at_s`` [s] (absent or ``inf``: never) and lasts
+    ``*_duration_s`` [s] (default ``inf``: for ever), both rounded to whole
+    samples (a duration is at least one sample).  The faults act on the
+    *reading* the driver delivers (``MEAS_*`` of :mod:`drivers.base`), never on
+    the simulated table itself; see :mod:`drivers.sim.faults` for what each one
+    looks like to the loop and what the supervisor can detect.
+
+    Attributes
+    ----------
+    time_base
+        ``"run"`` (default): times count from the start of each run, i.e. from
+        the sample at which the hard loop calls ``driver.mark_run_start()``;
+        every run start re-arms the faults, and nothing is injected before the
+        first run.  A time below one sample period acts from the run's sample 1
+        (the reading of sample 0 was taken before the start command).
+        ``"driver"``: times count from the driver's sample 0 (its construction
+        or ``reset()``).
+    stuck_at_s, stuck_duration_s, stuck_channel
+        Sensor stuck: the ``stuck_channel`` readings (``"both"``: table
+        acceleration and displacement, ``"accel"``, ``"disp"``) stay frozen at
+        their values of the first stuck sample [m/s^2, m], while the sample
+        counter still advances (new, but constant, readings).
+    nan_at_s, nan_duration_s, nan_channel
+        The ``nan_channel`` readings are NaN.
+    timeout_at_s, timeout_duration_s
+        Sensor timeout: no new reading, the driver repeats its last delivered
+        measurement unchanged, including its ``MEAS_SAMPLE`` counter.
+    spike_at_s, spike_samples
+        Spike: for ``spike_samples`` samples [-] (default 1) the readings are
+        offset by ``spike_accel_mps2`` [m/s^2] and ``spike_disp_m`` [m] (an
+        offset beyond the sensor's range makes an out-of-range reading).
+    """
+
+    time_base: str = "run"
+    stuck_at_s: float = math.inf
+    stuck_duration_s: float = math.inf
+    stuck_channel: str = "both"
+    nan_at_s: float = math.inf
+    nan_duration_s: float = math.inf
+    nan_channel: str = "both"
+    timeout_at_s: float = math.inf
+    timeout_duration_s: float = math.inf
+    spike_at_s: float = math.inf
+    spike_samples: int = 1
+    spike_accel_mps2: float = 0.0
+    spike_disp_m: float = 0.0
+
+    @property
+    def enabled(self) -> bool:
+        """True if any fault is scheduled."""
+        return any(math.isfinite(t) for t in (self.stuck_at_s, self.nan_at_s,
+                                              self.timeout_at_s, self.spike_at_s))
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The simulated plant: what the sim backend adds to :class:`SystemParams`.
+
+    Attributes
+    ----------
+    backend
+        Driver backend name (``"sim"``).
+    substep_s
+        Largest fixed integration step [s] (RK4).
+    stroke_m
+        Table stroke limit +- [m]; the simulated table hits an end stop there.
+    accel_noise_rms_mps2, disp_noise_rms_m
+        Seeded white sensor noise on table acceleration [m/s^2] and displacement [m].
+    seed
+        Seed of the sensor noise.
+    friction
+        Sliding interface.
+    springs
+        One per storey of :class:`SystemParams`, bottom up.
+    faults
+        Sensor faults to inject (``[plant.faults]``); none by default.
+    """
+
+    backend: str = "sim"
+    substep_s: float = 5e-5
+    stroke_m: float = 0.5
+    accel_noise_rms_mps2: float = 0.02
+    disp_noise_rms_m: float = 1e-5
+    seed: int = 1
+    friction: FrictionConfig = field(default_factory=FrictionConfig)
+    springs: tuple[StoreySpring, ...] = ()
+    faults: FaultInjection = field(default_factory=FaultInjection)
+
+
+
+def parse_faults(section: Section) -> FaultInjection:
+    """``[plant.faults]``: every key optional; a detail of a fault that is not
+    scheduled (no ``*_at_s``) is an error, so a misspelt start cannot pass silently."""
+    def start(name: str) -> float:
+        return section.number(name, math.inf, check=lambda v: v >= 0,
+                              what=">= 0 s (or inf: never)")
+
+    def duration(name: str) -> float:
+        return section.number(name, math.inf, check=lambda v: v > 0, what="> 0 s")
+
+    faults = FaultInjection(
+        time_base=section.string("time_base", "run", choices=FAULT_TIME_BASES),
+        stuck_at_s=start("stuck_at_s"),
+        stuck_duration_s=duration("stuck_duration_s"),
+        stuck_channel=section.string("stuck_channel", "both", choices=FAULT_CHANNELS),
+        nan_at_s=start("nan_at_s"),
+        nan_duration_s=duration("nan_duration_s"),
+        nan_channel=section.string("nan_channel", "both", choices=FAULT_CHANNELS),
+        timeout_at_s=start("timeout_at_s"),
+        timeout_duration_s=duration("timeout_duration_s"),
+        spike_at_s=start("spike_at_s"),
+        spike_samples=section.integer("spike_samples", 1, minimum=1),
+        spike_accel_mps2=section.number("spike_accel_mps2", 0.0, check=math.isfinite,
+                                        what="finite"),
+        spike_disp_m=section.number("spike_disp_m", 0.0, check=math.isfinite, what="finite"),
+    )
+    section.finish()
+    details = {"stuck": ("stuck_duration_s", "stuck_channel"),
+               "nan": ("nan_duration_s", "nan_channel"),
+               "timeout": ("timeout_duration_s",),
+               "spike": ("spike_samples", "spike_accel_mps2", "spike_disp_m")}
+    for fault, keys in details.items():
+        if math.isfinite(getattr(faults, f"{fault}_at_s")):
+            continue
+        for key in keys:
+            if key in section.data:
+                raise section.error(key, f"has no effect without {fault}_at_s")
+    if (math.isfinite(faults.spike_at_s) and faults.spike_accel_mps2 == 0.0
+            and faults.spike_disp_m == 0.0):
+        raise section.error("spike_at_s", "needs a non-zero spike_accel_mps2 or spike_disp_m")
+    return faults
+
+
+def parse_plant(section: Section, system: SystemParams | None,
+                sample_rate_hz: float) -> PlantConfig:
+    """Validate ``[plant]`` (with its friction, storeys and faults)."""
+    period = 1.0 / sample_rate_hz
+    substep = section.number("substep_s", 5e-5, check=lambda v: 0 < v <= period,
+                             what=f"> 0 and <= the sample period {period} s")
+    fr = section.sub("friction", {})
+    mu_max = fr.number("mu_max", 0.22, check=lambda v: 0 <= v < 10, what=">= 0")
+    friction = FrictionConfig(
+        enabled=fr.boolean("enabled", True),
+        mu_max=mu_max,
+        mu_min=fr.number("mu_min", 0.15, check=lambda v: 0 <= v <= mu_max,
+                         what=f">= 0 and <= mu_max ({mu_max})"),
+        gamma_s_per_m=fr.non_negative("gamma_s_per_m", 20.0),
+        eps_v_mps=fr.positive("eps_v_mps", 0.001),
+        gravity_mps2=fr.positive("gravity_mps2", GRAVITY_MPS2),
+    )
+    fr.finish()
+    springs = []
+    for sub in section.subs("storey"):
+        kind = sub.string("spring", "linear", choices=("linear", "trilinear"))
+        if kind == "trilinear":
+            limits = sub.numbers("elastic_limits_m", length=2)
+            ratios = sub.numbers("stiffness_ratios", length=2)
+            if not 0 < limits[0] < limits[1]:
+                raise sub.error("elastic_limits_m", "must be 0 < Delta_1 < Delta_2")
+            if not all(0 <= r <= 1 for r in ratios):
+                raise sub.error("stiffness_ratios", "must lie in [0, 1]")
+            springs.append(StoreySpring("trilinear", limits, ratios))
+        else:
+            springs.append(StoreySpring())
+        sub.finish()
+    n_storeys = len(system.storeys) if system else 0
+    if springs and len(springs) != n_storeys:
+        raise section.error("storey", f"must list {n_storeys} storeys (as [system]), "
+                                      f"not {len(springs)}")
+    if not springs:
+        springs = [StoreySpring() for _ in range(n_storeys)]
+    plant = PlantConfig(
+        backend=section.string("backend", "sim"),
+        substep_s=substep,
+        stroke_m=section.positive("stroke_m", 0.5),
+        accel_noise_rms_mps2=section.non_negative("accel_noise_rms_mps2", 0.02),
+        disp_noise_rms_m=section.non_negative("disp_noise_rms_m", 1e-5),
+        seed=section.integer("seed", 1, minimum=0),
+        friction=friction,
+        springs=tuple(springs),
+        faults=parse_faults(section.sub("faults", {})),
+    )
+    section.finish()
+    return plant

@@ -1,0 +1,104 @@
+"""``[realtime]`` and ``[daemon]``: the hard loop's real-time switches and the service settings.
+
+Not real-time: validated once into frozen dataclasses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from nsbc_rt.config.section import Section
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """Real-time switches of the hard loop (``[realtime]``); see
+    :class:`nsbc_rt.rt.loop.RtSettings`."""
+
+    sched_fifo_priority: int = 80
+    lock_memory: bool = True
+    cpu: int | None = None
+    timer_slack_ns: int = 1
+    freeze_gc: bool = True
+    spin_ns: int = 20_000
+
+    @property
+    def settings(self):
+        """The :class:`~nsbc_rt.rt.loop.RtSettings` these switches describe."""
+        from nsbc_rt.rt.loop import RtSettings
+
+        return RtSettings(self.sched_fifo_priority, self.lock_memory, self.cpu,
+                          self.timer_slack_ns, self.freeze_gc, self.spin_ns)
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """The daemon's service settings (``[daemon]``).
+
+    Attributes
+    ----------
+    rig
+        Rig name in key expressions ``nsbc/<rig>/...`` and shared-memory names.
+    zenoh
+        Zenoh config: a JSON5 file path, or empty for the loopback default
+        ``tcp/127.0.0.1:<port>`` with multicast scouting off.
+    port
+        TCP port of the loopback default [-].
+    allow_remote
+        Allow a Zenoh config that listens beyond 127.0.0.1 (an explicit choice).
+    run_dir
+        Where plans, manifests and MCAP logs of runs go.
+    ring_seconds
+        Samples the shared ring holds [s] (several seconds: a restarted logger
+        continues from where the last one stopped).
+    shm_dir
+        Directory of the shared-memory files.
+    """
+
+    rig: str = "rig1"
+    zenoh: str = ""
+    port: int = 7447
+    allow_remote: bool = False
+    run_dir: str = "runs"
+    ring_seconds: float = 10.0
+    shm_dir: str = "/dev/shm"
+
+
+def parse_realtime(rt: Section) -> RealtimeConfig:
+    """Validate ``[realtime]``."""
+    cpu = rt.raw("cpu", -1)
+    if isinstance(cpu, bool) or not isinstance(cpu, int) or cpu < -1:
+        raise rt.error("cpu", f"must be a CPU number, or -1 for no pinning, not {cpu!r}")
+    realtime = RealtimeConfig(
+        sched_fifo_priority=rt.integer("sched_fifo_priority", 80, minimum=0),
+        lock_memory=rt.boolean("lock_memory", True),
+        cpu=None if cpu == -1 else cpu,
+        timer_slack_ns=rt.integer("timer_slack_ns", 1, minimum=0),
+        freeze_gc=rt.boolean("freeze_gc", True),
+        spin_ns=rt.integer("spin_ns", 20_000, minimum=0),
+    )
+    if realtime.sched_fifo_priority > 99:
+        raise rt.error("sched_fifo_priority", "must be 0 (off) or 1-99")
+    rt.finish()
+    return realtime
+
+
+def parse_daemon(dm: Section) -> DaemonConfig:
+    """Validate ``[daemon]``."""
+    rig = dm.string("rig", "rig1")
+    if not rig or not all(c.isalnum() or c in "-_" for c in rig):
+        raise dm.error("rig", f"must be letters, digits, '-' or '_', not {rig!r}")
+    daemon = DaemonConfig(
+        rig=rig,
+        zenoh=dm.string("zenoh", ""),
+        port=dm.integer("port", 7447, minimum=1),
+        allow_remote=dm.boolean("allow_remote", False),
+        run_dir=dm.string("run_dir", "runs"),
+        ring_seconds=dm.number("ring_seconds", 10.0, check=lambda v: 1 <= v <= 600,
+                               what="between 1 and 600 s"),
+        shm_dir=dm.string("shm_dir", "/dev/shm"),
+    )
+    if daemon.port > 65535:
+        raise dm.error("port", "must be <= 65535")
+    dm.finish()
+    return daemon
