@@ -44,12 +44,19 @@ MEASUREMENT_SIZE = 4
 
 #: the table reached its stroke limit during the last sample period (other bits reserved)
 STATUS_STROKE_LIMIT = 1
+#: the reading is a bridged (predicted) sample: its sensor data did not arrive in time
+STATUS_BRIDGED = 2
+#: redundant sensors of the reading disagree (e.g. the two accelerometers of the CAN gateway)
+STATUS_SENSOR_DISAGREE = 4
+#: the table's gateway reports a fault (its watchdog latched, output ramping to zero)
+STATUS_GATEWAY_FAULT = 8
 
 #: entry point group that lists driver backends (``name = "module:Class"``)
 ENTRY_POINT_GROUP = "nsbc_rt.drivers"
 
 #: backends that work without installed entry points; imported lazily
-BUILTIN_BACKENDS: dict[str, str] = {"sim": "drivers.sim.backend:SimPlantDriver"}
+BUILTIN_BACKENDS: dict[str, str] = {"sim": "drivers.sim.backend:SimPlantDriver",
+                                    "can": "drivers.can.backend:CanDriver"}
 
 
 # --------------------------------------------------------------------------- the ABC
@@ -119,6 +126,14 @@ class Driver(abc.ABC):
         sample, but called inside the paced loop: it must return within
         well under a sample period (no I/O that can block).
         """
+
+    def statistics(self) -> dict[str, Any]:
+        """The backend's counters (frames, gaps, errors...), for the run's log.
+
+        Not per sample: the hard loop calls it at the end of a run.  The default
+        has none.
+        """
+        return {}
 
     def _close(self) -> None:  # noqa: B027 - optional hook, deliberately not abstract
         """Release the backend's resources; called once by :meth:`close`."""

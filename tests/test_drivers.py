@@ -118,7 +118,7 @@ def test_sim_driver_after_close_raises():
 
 # --------------------------------------------------------------------------- registry
 def test_sim_is_found_without_entry_points(no_entry_points, clean_registry):
-    assert available_backends() == ["sim"]
+    assert available_backends() == ["can", "sim"]
     with open_driver("sim", **SIM_KWARGS) as driver:
         assert isinstance(driver, SimPlantDriver)
         assert driver.sample_rate_hz == 1000.0
@@ -130,7 +130,7 @@ def test_entry_points_are_listed_and_loaded_lazily(monkeypatch, clean_registry):
         ("sim2", "drivers.sim.backend:SimPlantDriver"),
         ("broken", "no_such_module_nsbc:Driver"),
     ))
-    assert available_backends() == ["broken", "sim", "sim2"]    # nothing imported for this
+    assert available_backends() == ["broken", "can", "sim", "sim2"]    # nothing imported for this
     with open_driver("sim2", **SIM_KWARGS) as driver:
         assert isinstance(driver, SimPlantDriver)
     with pytest.raises(DriverError, match="broken") as info:
@@ -144,6 +144,8 @@ def test_installed_entry_point_matches_the_builtin():
     assert 'sim = "drivers.sim.backend:SimPlantDriver"' in text
     assert base.BUILTIN_BACKENDS["sim"] == "drivers.sim.backend:SimPlantDriver"
     assert "sim" in available_backends()     # whether or not the package is installed
+    assert 'can = "drivers.can.backend:CanDriver"' in text
+    assert base.BUILTIN_BACKENDS["can"] == "drivers.can.backend:CanDriver"
 
 
 def test_unknown_backend_lists_the_known_ones(no_entry_points, clean_registry):

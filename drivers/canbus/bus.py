@@ -130,7 +130,7 @@ class IpcBus(can.BusABC):
             self._timeout = timeout
         try:
             n = self._sock.recv_into(self._rx)
-        except TimeoutError:
+        except (TimeoutError, BlockingIOError):  # timeout 0 makes the socket non-blocking
             return None, False
         except OSError as exc:
             raise can.CanOperationError(f"nsbc_ipc: receive failed: {exc}") from exc

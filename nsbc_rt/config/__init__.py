@@ -17,6 +17,7 @@ Layout of a config file (see ``configs/paper-sim.toml`` for a complete one)::
     [plant.faults]  sensor faults the simulated plant injects (all off by default)
     [reference]   window, taper and padding of the reference record
     [metrics]     band of S_f
+    [driver]      the daemon's backend (default: [plant] backend); [driver.can] CAN settings
     [[simulate.case]]  controller/model pairs that `nsbc-rt simulate` runs
 """
 
@@ -28,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from nsbc_rt.config.driver import CanConfig, DriverConfig, parse_driver
 from nsbc_rt.config.plant import (
     FAULT_CHANNELS,
     FAULT_TIME_BASES,
@@ -43,8 +45,9 @@ from nsbc_rt.config.service import DaemonConfig, RealtimeConfig, parse_daemon, p
 from nsbc_rt.errors import ConfigError
 
 __all__ = [
-    "FAULT_CHANNELS", "FAULT_TIME_BASES", "GRAVITY_MPS2", "CaseConfig", "Config",
-    "ControllerConfig", "DaemonConfig", "FaultInjection", "FrictionConfig", "MetricsConfig",
+    "FAULT_CHANNELS", "FAULT_TIME_BASES", "GRAVITY_MPS2", "CanConfig", "CaseConfig", "Config",
+    "ControllerConfig", "DaemonConfig", "DriverConfig", "FaultInjection", "FrictionConfig",
+    "MetricsConfig",
     "ModelSpec", "PhysicalModelSpec", "PlantConfig", "RealtimeConfig", "ReferenceConfig",
     "Storey", "StoreySpring", "SystemParams", "TransferFunctionModelSpec", "load_config",
     "parse_config",
@@ -180,6 +183,8 @@ class Config:
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     safety: Any = None
+    #: ``[driver]``: the daemon's backend; None: ``[plant] backend`` (the simulated plant)
+    driver: DriverConfig | None = None
 
     def model(self, name: str) -> ModelSpec:
         """The model called ``name``; a :class:`ConfigError` if there is none."""
@@ -309,6 +314,8 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
 
     realtime = parse_realtime(top.sub("realtime", {}))
     daemon = parse_daemon(top.sub("daemon", {}))
+    driver = parse_driver(top.sub("driver"), fs) if "driver" in data else None
+    top.used.add("driver")
 
     from nsbc_rt.rt.supervisor import limits_from_mapping
 
@@ -343,6 +350,7 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
         realtime=realtime,
         daemon=daemon,
         safety=safety,
+        driver=driver,
     )
 
 

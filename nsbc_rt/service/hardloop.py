@@ -88,6 +88,7 @@ class HardLoop:
         self.stop_requested = False
         self.run_samples = 0
         self.shutdown = False
+        self.hardware_paced = bool(driver.hardware_paced)
 
     def warm_up(self) -> None:
         """Compile or load every numba kernel before the first paced cycle."""
@@ -206,7 +207,8 @@ class HardLoop:
         self.emit("run_end", samples=int(self.samples.write_count) + 1,
                   reference_samples=self.n_reference, completed=self.k >= self.n_reference,
                   faults=describe_flags(self.fault_flags), overruns=self.pacer.overruns,
-                  missed_deadlines=self.pacer.missed, **self.run_info)
+                  missed_deadlines=self.pacer.missed, driver=self.driver.statistics(),
+                  **self.run_info)
         self._set_state(final)
 
     # ------------------------------------------------------------------ the cycle
@@ -218,6 +220,8 @@ class HardLoop:
         steady state.
         """
         measurement = self.driver.read()
+        if self.hardware_paced:  # the sample is due when it arrives: finish within T of it
+            self.pacer.deadline_ns = time.monotonic_ns()
         table_accel = measurement[MEAS_TABLE_ACCEL]
         table_disp = measurement[MEAS_TABLE_DISP]
         reading = measurement[MEAS_SAMPLE]
@@ -306,9 +310,12 @@ class HardLoop:
 
 
 def open_configured_driver(config: Config) -> Driver:
-    """The driver the config names (``[plant] backend``), through the registry."""
-    return open_driver(config.plant.backend, system=config.system, plant=config.plant,
-                       sample_rate_hz=config.sample_rate_hz)
+    """The driver the config names (``[driver] backend``, else ``[plant] backend``),
+    through the registry; ``[driver]``'s backend options go in as keywords."""
+    backend = config.driver.backend if config.driver is not None else config.plant.backend
+    options = config.driver.options() if config.driver is not None else {}
+    return open_driver(backend, system=config.system, plant=config.plant,
+                       sample_rate_hz=config.sample_rate_hz, **options)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,375 @@
+"""The ``can`` driver backend: the table's CAN gateway through any python-can interface.
+
+Cycle, for sample k (hardware paced: the gateway's sensor frames set the pace)::
+
+    measurement = driver.read()   # waits for SENSOR_ACCEL + SENSOR_DISP of sample k
+    driver.write(u)               # DRIVE_CMD u[k], SampleCounter = k mod 65536
+
+The driver only speaks python-can (``can.Bus(**[driver.can])``): it does not know
+whether the bus is SocketCAN, PCAN, Kvaser, ``virtual`` or the cross-process
+``nsbc_ipc`` bus.  The frames come from the DBC (:mod:`drivers.can.protocol`).
+
+Checks, each counted (:meth:`CanDriver.statistics`):
+
+- a frame with a wrong CRC or length is dropped (``crc_errors``, ``bad_length``);
+- a frame with an unknown identifier is ignored (``unknown_ids``);
+- a sensor frame of a sample already delivered is a ``duplicate`` (same counter) or
+  ``stale`` (older: late or out of order); a part of an older sample arriving after a
+  part of a newer one is ``out_of_order``; a sample whose two frames do not both
+  arrive is ``incomplete``;
+- a sample that is not there ``timeout_periods`` sample periods after the previous
+  one is bridged (``bridged``): the reading is held or extrapolated, its counter
+  advances and ``STATUS_BRIDGED`` is set; at most ``bridge_samples`` in a row.
+  After that the reading stops advancing (``no_reading``) and the supervisor's
+  sensor-timeout check ramps the table down.  Samples skipped when a later one
+  arrives first are ``missing``;
+- the accelerometers' mean is the table acceleration; if they differ by more than
+  ``accel_disagree_mps2`` the reading has ``STATUS_SENSOR_DISAGREE`` (``disagree``);
+- a gateway fault (watchdog latched, fault frame) sets ``STATUS_GATEWAY_FAULT``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import can as pycan
+import numpy as np
+
+from drivers.base import (
+    MEAS_SAMPLE,
+    MEAS_STATUS,
+    MEAS_TABLE_ACCEL,
+    MEAS_TABLE_DISP,
+    MEASUREMENT_SIZE,
+    STATUS_BRIDGED,
+    STATUS_GATEWAY_FAULT,
+    STATUS_SENSOR_DISAGREE,
+    STATUS_STROKE_LIMIT,
+    Driver,
+)
+from drivers.can.protocol import (
+    GW_STATUS_STROKE_LIMIT,
+    GW_STATUS_WATCHDOG,
+    NODE_IDLE,
+    NODE_RUNNING,
+    load_protocol,
+)
+from nsbc_rt.config.driver import CanConfig
+from nsbc_rt.errors import DriverError
+
+#: counters of :meth:`CanDriver.statistics`, in the order of the counter array
+COUNTERS = ("frames", "samples", "bridged", "no_reading", "missing", "crc_errors",
+            "bad_length", "unknown_ids", "duplicate", "stale", "out_of_order", "incomplete",
+            "disagree", "gateway_faults", "gateway_heartbeats", "tx_errors")
+_C = {name: i for i, name in enumerate(COUNTERS)}
+(C_FRAMES, C_SAMPLES, C_BRIDGED, C_NO_READING, C_MISSING, C_CRC, C_LENGTH, C_UNKNOWN,
+ C_DUPLICATE, C_STALE, C_OUT_OF_ORDER, C_INCOMPLETE, C_DISAGREE, C_GW_FAULTS, C_GW_HB,
+ C_TX_ERRORS) = range(len(COUNTERS))
+
+#: read() waits at least this fraction of a sample period for a frame before it bridges
+MIN_WAIT_PERIODS = 0.25
+
+
+def open_bus(config: CanConfig) -> pycan.BusABC:
+    """``can.Bus`` for the settings; one clear error naming interface and channel.
+
+    Not real-time.
+
+    Raises
+    ------
+    DriverError
+        If python-can cannot open the bus.
+    """
+    try:
+        return pycan.Bus(**config.bus_kwargs())
+    except Exception as exc:  # CanError, OSError, ImportError of a vendor library...
+        raise DriverError(f"cannot open the CAN bus (interface {config.interface!r}, "
+                          f"channel {config.channel!r}): {exc}") from exc
+
+
+class CanDriver(Driver):
+    """Driver backend for a shake table behind a CAN gateway.
+
+    Parameters
+    ----------
+    sample_rate_hz
+        fs [Hz]; the gateway sends one sensor sample per period T = 1/fs.
+    can
+        ``[driver.can]`` settings (python-can bus, DBC, bridging, heartbeat).
+    system, plant
+        Accepted for the registry's common signature; unused.
+    bus
+        An already open python-can bus to use instead of opening one (tests);
+        it is not shut down by :meth:`close`.
+    latency_capacity
+        Round trips (sensor frame received -> drive frame sent) kept [samples].
+
+    Raises
+    ------
+    DriverError
+        If the bus cannot be opened; :class:`~drivers.can.protocol.ProtocolError`
+        if the DBC does not match.
+    """
+
+    hardware_paced = True
+
+    def __init__(self, *, sample_rate_hz: float, can: CanConfig | None = None,
+                 system: Any = None, plant: Any = None, bus: pycan.BusABC | None = None,
+                 latency_capacity: int = 1 << 20) -> None:
+        super().__init__(sample_rate_hz)
+        self.config = config = can or CanConfig()
+        self.protocol = load_protocol(config.dbc or None)
+        p = self.protocol
+        self._accel, self._disp = p["SENSOR_ACCEL"], p["SENSOR_DISP"]
+        self._drive, self._hb = p["DRIVE_CMD"], p["HEARTBEAT_CONTROLLER"]
+        self._hb_gw, self._fault = p["HEARTBEAT_GATEWAY"], p["GATEWAY_FAULT"]
+        self._accel_id, self._disp_id = self._accel.frame_id, self._disp.frame_id
+        self._hb_gw_id, self._fault_id = self._hb_gw.frame_id, self._fault.frame_id
+        self._own_ids = frozenset((self._drive.frame_id, self._hb.frame_id))
+        self._accel_scale = self._accel.scale[0]
+        self._disp_scale = self._disp.scale[0]
+        self._disagree_raw = config.accel_disagree_mps2 / self._accel_scale
+        self._own_bus = bus is None
+        self.bus = open_bus(config) if bus is None else bus
+        self._measurement = np.zeros(MEASUREMENT_SIZE)
+        self.counters = np.zeros(len(COUNTERS), dtype=np.int64)
+        self._drive_msg = pycan.Message(arbitration_id=self._drive.frame_id,
+                                        is_extended_id=False,
+                                        data=bytearray(self._drive.length))
+        self._hb_msg = pycan.Message(arbitration_id=self._hb.frame_id, is_extended_id=False,
+                                     data=bytearray(self._hb.length))
+        self._period_ns = round(1e9 / self.sample_rate_hz)
+        self._timeout_ns = round(config.timeout_periods * self._period_ns)
+        self._min_wait_ns = round(MIN_WAIT_PERIODS * self._period_ns)
+        self._hb_every = max(1, round(config.heartbeat_s * self.sample_rate_hz))
+        self._round_trip = np.zeros(max(1, int(latency_capacity)), dtype=np.int64)
+        self._n_round_trip = 0
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        self._synced = False
+        self._lost = False
+        self._last16 = 0
+        self._sample = 0
+        self._deadline_ns = time.monotonic_ns() + self._timeout_ns
+        self._bridged_run = 0
+        self._pend_valid = False
+        self._pend_counter = 0
+        self._pend_have = 0
+        self._pend_a1 = self._pend_a2 = self._pend_status = self._pend_disp = 0
+        self._slope_accel = self._slope_disp = 0.0
+        self._rx_ns = 0
+        self._fresh = False
+        self._gateway_fault = False
+        self._gateway_state = -1
+        self._writes = 0
+        self._alive = 0
+
+    # ------------------------------------------------------------------ per sample
+    def read(self) -> np.ndarray:
+        """The next sample's measurement (layout ``MEAS_*``), waiting for its frames.
+
+        Real-time: waits on the bus until the sensor frames of the next sample
+        are complete, or until ``timeout_periods`` sample periods after the last
+        sample (at least a quarter period from the call); then bridges or, past
+        ``bridge_samples``, returns the last reading unchanged.  Allocates only
+        what python-can does per received frame (one ``pycan.Message``) and Python
+        numbers.  Never raises for a missing frame.
+        """
+        now = time.monotonic_ns()
+        deadline = self._deadline_ns
+        if deadline < now + self._min_wait_ns:
+            deadline = now + self._min_wait_ns
+        recv = self.bus.recv
+        while True:
+            remaining = deadline - time.monotonic_ns()
+            msg = recv(remaining * 1e-9 if remaining > 0 else 0.0)
+            if msg is None:
+                return self._gap()
+            if self._take(msg):
+                return self._measurement
+
+    def _take(self, msg: pycan.Message) -> bool:
+        """Check one frame; True when it completed the next sample.  Real-time."""
+        c = self.counters
+        c[C_FRAMES] += 1
+        can_id = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            c[C_UNKNOWN] += 1
+            return False
+        data = msg.data
+        if can_id == self._accel_id:
+            packer, part = self._accel, 1
+        elif can_id == self._disp_id:
+            packer, part = self._disp, 2
+        elif can_id == self._hb_gw_id or can_id == self._fault_id:
+            packer = self._hb_gw if can_id == self._hb_gw_id else self._fault
+            if len(data) != packer.length:
+                c[C_LENGTH] += 1
+            elif not packer.crc_ok(data):
+                c[C_CRC] += 1
+            elif can_id == self._hb_gw_id:
+                c[C_GW_HB] += 1
+                self._gateway_state = data[0]
+                self._gateway_fault = data[0] != 0
+            else:
+                c[C_GW_FAULTS] += 1
+                self._gateway_fault = True
+            return False
+        elif can_id in self._own_ids:
+            return False  # our own frames (receive_own_messages) or another controller's
+        else:
+            c[C_UNKNOWN] += 1
+            return False
+        if len(data) != packer.length:
+            c[C_LENGTH] += 1
+            return False
+        if not packer.crc_ok(data):
+            c[C_CRC] += 1
+            return False
+        fields = packer.unpack(data)
+        counter = fields[2] if part == 1 else fields[1]
+        if self._synced and not self._lost:
+            ahead = (counter - self._last16) & 0xFFFF
+            if ahead == 0:
+                c[C_DUPLICATE] += 1
+                return False
+            if ahead >= 0x8000:
+                c[C_STALE] += 1
+                return False
+        if self._pend_valid and counter != self._pend_counter:
+            if ((counter - self._pend_counter) & 0xFFFF) >= 0x8000:
+                c[C_OUT_OF_ORDER] += 1  # older than the half sample we hold
+                return False
+            c[C_INCOMPLETE] += 1
+            self._pend_have = 0
+        if not self._pend_valid or counter != self._pend_counter:
+            self._pend_valid = True
+            self._pend_counter = counter
+            self._pend_have = 0
+        if part & self._pend_have:
+            c[C_DUPLICATE] += 1
+            return False
+        self._pend_have |= part
+        if part == 1:
+            self._pend_a1, self._pend_a2, self._pend_status = fields[0], fields[1], fields[3]
+        else:
+            self._pend_disp = fields[0]
+        if self._pend_have != 3:
+            return False
+        self._deliver(counter)
+        return True
+
+    def _deliver(self, counter: int) -> None:
+        """Both frames of sample ``counter`` are in: fill the measurement.  Real-time."""
+        c = self.counters
+        m = self._measurement
+        if self._synced:
+            ahead = (counter - self._last16) & 0xFFFF
+            if ahead > 1 and not self._lost:
+                c[C_MISSING] += ahead - 1
+            self._sample += ahead
+        else:
+            self._sample = counter
+            self._synced = True
+        self._last16 = counter
+        self._lost = False
+        self._pend_valid = False
+        a1, a2 = self._pend_a1, self._pend_a2
+        accel = 0.5 * (a1 + a2) * self._accel_scale
+        disp = self._pend_disp * self._disp_scale
+        status = 0
+        difference = a1 - a2
+        if difference > self._disagree_raw or -difference > self._disagree_raw:
+            status |= STATUS_SENSOR_DISAGREE
+            c[C_DISAGREE] += 1
+        gw_status = self._pend_status
+        if gw_status & GW_STATUS_STROKE_LIMIT:
+            status |= STATUS_STROKE_LIMIT
+        if gw_status & GW_STATUS_WATCHDOG or self._gateway_fault:
+            status |= STATUS_GATEWAY_FAULT
+        self._slope_accel = accel - m[MEAS_TABLE_ACCEL]
+        self._slope_disp = disp - m[MEAS_TABLE_DISP]
+        m[MEAS_TABLE_ACCEL] = accel
+        m[MEAS_TABLE_DISP] = disp
+        m[MEAS_SAMPLE] = self._sample
+        m[MEAS_STATUS] = status
+        self._bridged_run = 0
+        c[C_SAMPLES] += 1
+        now = time.monotonic_ns()
+        self._rx_ns = now
+        self._fresh = True
+        self._deadline_ns = now + self._timeout_ns
+
+    def _gap(self) -> np.ndarray:
+        """No sample in time: bridge it, or (past the limit) repeat the reading.  Real-time."""
+        m = self._measurement
+        self._deadline_ns = time.monotonic_ns() + self._period_ns
+        self._fresh = False
+        if not self._synced:
+            return m
+        if self._bridged_run < self.config.bridge_samples and not self._lost:
+            self._bridged_run += 1
+            self.counters[C_BRIDGED] += 1
+            if self.config.bridge == "extrapolate":
+                m[MEAS_TABLE_ACCEL] += self._slope_accel
+                m[MEAS_TABLE_DISP] += self._slope_disp
+            self._sample += 1
+            self._last16 = (self._last16 + 1) & 0xFFFF
+            m[MEAS_SAMPLE] = self._sample
+            m[MEAS_STATUS] = int(m[MEAS_STATUS]) | STATUS_BRIDGED
+        else:
+            self._lost = True
+            self.counters[C_NO_READING] += 1
+        return m
+
+    def write(self, drive_m: float) -> None:
+        """Send DRIVE_CMD u[k] = ``drive_m`` [m] answering the last sample; heartbeat.
+
+        Real-time: packs into the preallocated frame; one bus ``send`` (two on
+        heartbeat samples); a send error is counted, never raised.
+        """
+        msg = self._drive_msg
+        self._drive.pack_into(msg.data, drive_m, self._last16)
+        try:
+            self.bus.send(msg)
+        except pycan.CanError:
+            self.counters[C_TX_ERRORS] += 1
+        if self._fresh:
+            self._round_trip[self._n_round_trip % self._round_trip.size] = (
+                time.monotonic_ns() - self._rx_ns)
+            self._n_round_trip += 1
+            self._fresh = False
+        self._writes += 1
+        if self._writes >= self._hb_every:
+            self._writes = 0
+            self._alive = (self._alive + 1) & 0xFF
+            hb = self._hb_msg
+            self._hb.pack_into(hb.data, NODE_RUNNING if drive_m != 0.0 else NODE_IDLE,
+                               self._alive)
+            try:
+                self.bus.send(hb)
+            except pycan.CanError:
+                self.counters[C_TX_ERRORS] += 1
+
+    # ------------------------------------------------------------------ not per sample
+    def statistics(self) -> dict[str, Any]:
+        """Counters (see :data:`COUNTERS`), the gateway's state, round-trip percentiles."""
+        stats: dict[str, Any] = {name: int(self.counters[i]) for i, name in enumerate(COUNTERS)}
+        stats["gateway_state"] = int(self._gateway_state)
+        trips = self.round_trips_us()
+        if trips.size:
+            stats["round_trip_us"] = {"p50": float(np.percentile(trips, 50)),
+                                      "p99": float(np.percentile(trips, 99)),
+                                      "max": float(trips.max()), "n": int(trips.size)}
+        return stats
+
+    def round_trips_us(self) -> np.ndarray:
+        """The kept round trips, sensor sample complete -> drive frame sent [us] (a copy)."""
+        n = min(self._n_round_trip, self._round_trip.size)
+        return self._round_trip[:n] * 1e-3
+
+    def _close(self) -> None:
+        if self._own_bus:
+            self.bus.shutdown()
