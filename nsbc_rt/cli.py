@@ -216,6 +216,20 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     return run_daemon(args.config)
 
 
+def cmd_plant(args: argparse.Namespace) -> int:
+    """The simulated table as a node on a CAN bus (hardware in the loop)."""
+    from nsbc_rt.service.plant_node import run_plant_node
+
+    return run_plant_node(args)
+
+
+def cmd_canbus(args: argparse.Namespace) -> int:
+    """The cross-process CAN bus broker."""
+    from drivers.canbus.broker import run_broker
+
+    return run_broker(args.channel, args.bitrate, args.quiet, args.priority)
+
+
 def cmd_command(args: argparse.Namespace) -> int:
     """``load``, ``arm``, ``start``, ``stop``, ``abort``, ``clear``, ``status``..."""
     config, client = _client(args)
@@ -338,6 +352,20 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Run the real-time service until SIGTERM.")
     dmn.add_argument("--config", default=DEFAULT_CONFIG, help="TOML config file")
     dmn.set_defaults(func=cmd_daemon)
+
+    from drivers.canbus.broker import add_arguments as canbus_arguments
+    from nsbc_rt.service.plant_node import add_arguments as plant_arguments
+
+    plant = sub.add_parser("plant", help="the simulated table as a CAN node (HIL)",
+                           description="Run the simulated plant behind its CAN gateway, "
+                           "paced by its own clock (see docs/CAN.md).")
+    plant_arguments(plant)
+    plant.set_defaults(func=cmd_plant)
+    canbus = sub.add_parser("canbus", help="the cross-process CAN bus (nsbc_ipc broker)",
+                            description="Serve a CAN bus on a Unix socket for nodes on "
+                            "python-can interface nsbc_ipc (see docs/CAN.md).")
+    canbus_arguments(canbus)
+    canbus.set_defaults(func=cmd_canbus)
 
     def record_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("record", nargs="?", help="ground-motion record (default: the "

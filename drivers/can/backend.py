@@ -18,8 +18,10 @@ Checks, each counted (:meth:`CanDriver.statistics`):
   part of a newer one is ``out_of_order``; a sample whose two frames do not both
   arrive is ``incomplete``;
 - a sample that is not there ``timeout_periods`` sample periods after the previous
-  one is bridged (``bridged``): the reading is held or extrapolated, its counter
-  advances and ``STATUS_BRIDGED`` is set; at most ``bridge_samples`` in a row.
+  one (and a quarter period after ``read`` was called, longer if the process itself
+  was stalled past the deadline) is bridged (``bridged``): the reading is held or
+  extrapolated, its counter advances and ``STATUS_BRIDGED`` is set; at most
+  ``bridge_samples`` in a row.
   After that the reading stops advancing (``no_reading``) and the supervisor's
   sensor-timeout check ramps the table down.  Samples skipped when a later one
   arrives first are ``missing``;
@@ -142,6 +144,7 @@ class CanDriver(Driver):
         self._period_ns = round(1e9 / self.sample_rate_hz)
         self._timeout_ns = round(config.timeout_periods * self._period_ns)
         self._min_wait_ns = round(MIN_WAIT_PERIODS * self._period_ns)
+        self._oversleep_ns = self._period_ns // 2
         self._hb_every = max(1, round(config.heartbeat_s * self.sample_rate_hz))
         self._round_trip = np.zeros(max(1, int(latency_capacity)), dtype=np.int64)
         self._n_round_trip = 0
@@ -182,10 +185,18 @@ class CanDriver(Driver):
         if deadline < now + self._min_wait_ns:
             deadline = now + self._min_wait_ns
         recv = self.bus.recv
+        overslept = False
         while True:
             remaining = deadline - time.monotonic_ns()
             msg = recv(remaining * 1e-9 if remaining > 0 else 0.0)
             if msg is None:
+                now = time.monotonic_ns()
+                if now - deadline > self._oversleep_ns and not overslept:
+                    # we were not running (the machine stalled us, not the gateway):
+                    # give the frames that queued meanwhile a moment before bridging
+                    overslept = True
+                    deadline = now + self._min_wait_ns
+                    continue
                 return self._gap()
             if self._take(msg):
                 return self._measurement
@@ -233,7 +244,7 @@ class CanDriver(Driver):
         if self._synced and not self._lost:
             ahead = (counter - self._last16) & 0xFFFF
             if ahead == 0:
-                c[C_DUPLICATE] += 1
+                c[C_STALE if self._bridged_run else C_DUPLICATE] += 1  # late for a bridge
                 return False
             if ahead >= 0x8000:
                 c[C_STALE] += 1

@@ -2,7 +2,7 @@
 
 python-can's ``virtual`` interface only connects buses inside one process, and this
 project's machines have no SocketCAN.  :mod:`drivers.canbus.broker` is a small broker
-on a ``SOCK_SEQPACKET`` Unix domain socket; :class:`drivers.canbus.bus.IpcBus` is the
+on a Unix domain stream socket; :class:`drivers.canbus.bus.IpcBus` is the
 python-can interface (``interface="nsbc_ipc"``, registered through the ``can.interface``
 entry point) that connects to it.  The wire record is :mod:`drivers.canbus.wire`.
 """

@@ -1,4 +1,4 @@
-"""The cross-process CAN bus: a broker on a ``SOCK_SEQPACKET`` Unix domain socket.
+"""The cross-process CAN bus: a broker on a Unix domain stream socket.
 
 Every node (a :class:`drivers.canbus.bus.IpcBus`) connects to the broker's socket.
 The broker gives the nodes CAN semantics:
@@ -10,8 +10,11 @@ The broker gives the nodes CAN semantics:
   stuffed length (:func:`drivers.canbus.wire.frame_bits`) at that bit rate, and when
   several nodes have frames pending the lowest identifier wins arbitration (each
   node's own frames stay in FIFO order, as in one transmit queue);
-- a node that does not read fast enough loses frames (an RX overflow, counted), it
-  never stalls the bus.
+- a node that does not read fast enough has its frames queued (up to
+  :data:`MAX_OUTBOX_RECORDS`), then loses them (an RX overflow, counted); it never
+  stalls the bus.  (A stream socket, not ``SOCK_SEQPACKET``: Linux limits a
+  seqpacket socket's queue to ``net.unix.max_dgram_qlen`` = 10 packets, i.e. a few
+  milliseconds of traffic, and this VM stalls processes for longer.)
 
 Run it as ``nsbc-rt canbus --channel PATH [--bitrate 1000000]`` or
 ``python -m drivers.canbus.broker``.  Not real-time: one process, one thread; the
@@ -43,9 +46,11 @@ from drivers.canbus.wire import (
 )
 from nsbc_rt.errors import NsbcError
 
-#: remaining waits shorter than this are spun, not slept [ns]
-SPIN_NS = 200_000
+#: the last part of a wait for the wire that is spun, not slept [ns]
+SPIN_NS = 20_000
 _SNDBUF = 1 << 20
+#: records kept for a node whose socket is full before its frames are dropped
+MAX_OUTBOX_RECORDS = 4096
 
 
 class BrokerError(NsbcError, OSError):
@@ -60,6 +65,8 @@ class _Node:
     receive_own: bool = False
     hello: bool = False
     queue: collections.deque = field(default_factory=collections.deque)
+    inbox: bytearray = field(default_factory=bytearray)   # bytes of a record not yet whole
+    outbox: bytearray = field(default_factory=bytearray)  # records the socket did not take
     overflows: int = 0
     received: int = 0
 
@@ -101,7 +108,7 @@ class Broker:
 
     def _listen(self) -> socket.socket:
         if os.path.exists(self.channel):
-            probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             try:
                 probe.connect(self.channel)
             except OSError:
@@ -110,7 +117,7 @@ class Broker:
                 raise BrokerError(f"a CAN broker already listens on {self.channel}")
             finally:
                 probe.close()
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             sock.bind(self.channel)
             sock.listen(32)
@@ -139,20 +146,21 @@ class Broker:
         node.queue.clear()
 
     def _read(self, node: _Node) -> None:
-        while True:
-            record = bytearray(RECORD_SIZE)
-            try:
-                n = node.sock.recv_into(record)
-            except BlockingIOError:
-                return
-            except OSError:
-                self._drop(node)
-                return
-            if n == 0:
-                self._drop(node)
-                return
-            if n != RECORD_SIZE:
-                continue  # not a frame record: ignore it
+        try:
+            chunk = node.sock.recv(64 * RECORD_SIZE)
+        except BlockingIOError:
+            return
+        except OSError:
+            self._drop(node)
+            return
+        if not chunk:
+            self._drop(node)
+            return
+        inbox = node.inbox
+        inbox += chunk
+        whole = len(inbox) - len(inbox) % RECORD_SIZE
+        for offset in range(0, whole, RECORD_SIZE):
+            record = bytearray(inbox[offset:offset + RECORD_SIZE])
             _, can_id, flags, _, _ = HEADER.unpack_from(record)
             if can_id == HELLO_ID:
                 node.receive_own = bool(flags & HELLO_RECEIVE_OWN)
@@ -167,16 +175,38 @@ class Broker:
                 node.queue.append(record)
             else:
                 self._deliver(node, record)
+        del inbox[:whole]
 
     def _send(self, node: _Node, record: bytearray) -> None:
+        """Hand ``record`` to ``node``; what its socket does not take waits in its outbox."""
+        if node.outbox:
+            if len(node.outbox) >= MAX_OUTBOX_RECORDS * RECORD_SIZE:
+                node.overflows += 1  # the node does not read: an RX overflow
+                return
+            node.outbox += record
+            self._flush(node)
+            return
         try:
-            node.sock.send(record)
+            sent = node.sock.send(record)
         except BlockingIOError:
-            node.overflows += 1
+            sent = 0
         except OSError as exc:
             if exc.errno not in (errno.EPIPE, errno.ECONNRESET):
                 raise
             self._drop(node)
+            return
+        if sent < RECORD_SIZE:
+            node.outbox += record[sent:]
+
+    def _flush(self, node: _Node) -> None:
+        try:
+            sent = node.sock.send(node.outbox)
+        except BlockingIOError:
+            return
+        except OSError:
+            self._drop(node)
+            return
+        del node.outbox[:sent]
 
     def _deliver(self, sender: _Node, record: bytearray) -> None:
         """The frame ended on the bus now: stamp it and hand it to every listener."""
@@ -206,38 +236,36 @@ class Broker:
         self._in_flight = (best, record, start + duration)
         self.busy_ns += duration
 
-    def _timeout(self) -> float | None:
-        if self._in_flight is not None:
-            return max(0.0, (self._in_flight[2] - time.monotonic_ns()) / 1e9)
-        return 0.2  # wake up now and then to notice stop()
-
     def step(self) -> None:
-        """One round: wait for sockets (or the wire), read, relay."""
-        timeout = self._timeout()
-        if timeout is not None and timeout * 1e9 < SPIN_NS:
+        """One round: wait for sockets (or for the frame on the wire to end), read, relay."""
+        flight = self._in_flight
+        if flight is None:
+            # idle: wake up now and then to notice stop(), soon if an outbox waits
+            timeout = 0.001 if any(n.outbox for n in self._nodes.values()) else 0.2
+        else:
+            remaining = flight[2] - time.monotonic_ns()
+            if remaining > SPIN_NS:
+                time.sleep((remaining - SPIN_NS) * 1e-9)  # nanosleep, not a ms-rounded poll
+            while time.monotonic_ns() < flight[2]:
+                pass
             timeout = 0.0
         for key, _ in self._selector.select(timeout):
             if key.data is None:
                 self._accept()
             else:
                 self._read(key.data)
+        for node in list(self._nodes.values()):
+            if node.outbox:
+                self._flush(node)
         if not self.bitrate:
             return
-        while True:
-            now = time.monotonic_ns()
-            if self._in_flight is not None:
-                node, record, end = self._in_flight
-                if end - now > SPIN_NS:
-                    return
-                while time.monotonic_ns() < end:
-                    pass
-                self._in_flight = None
-                self._bus_free_ns = end
+        if flight is not None:
+            node, record, end = flight
+            self._in_flight = None
+            self._bus_free_ns = end
+            if node.sock.fileno() in self._nodes:
                 self._deliver(node, record)
-                now = time.monotonic_ns()
-            self._arbitrate(now)
-            if self._in_flight is None:
-                return
+        self._arbitrate(time.monotonic_ns())
 
     def serve(self) -> None:
         """Relay frames until :meth:`stop` (or SIGTERM/SIGINT in :func:`main`)."""
@@ -275,9 +303,31 @@ class Broker:
         self.close()
 
 
-def run_broker(channel: str, bitrate: int = 0, quiet: bool = False) -> int:
-    """Serve ``channel`` until SIGTERM or SIGINT; print one line when listening."""
+def _precise_sleep() -> None:
+    """Timer slack 1 ns for this thread, so sleeps to a frame's end wake on time."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+
+
+def run_broker(channel: str, bitrate: int = 0, quiet: bool = False, priority: int = 0) -> int:
+    """Serve ``channel`` until SIGTERM or SIGINT; print one line when listening.
+
+    ``priority`` > 0 runs the broker under SCHED_FIFO at that priority (the bus is
+    the rig's hardware: it should not wait behind the nodes); a refusal is a warning.
+    """
     with Broker(channel, bitrate) as broker:
+        _precise_sleep()
+        if priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except OSError as exc:
+                print(f"nsbc-rt canbus: warning: SCHED_FIFO {priority} refused: {exc}",
+                      file=sys.stderr)
+
         def on_signal(signum, frame):
             broker.stop()
 
@@ -298,7 +348,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:
-        return run_broker(args.channel, args.bitrate, args.quiet)
+        return run_broker(args.channel, args.bitrate, args.quiet, args.priority)
     except NsbcError as exc:
         print(f"canbus: error: {exc}", file=sys.stderr)
         return exc.exit_code
@@ -309,6 +359,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--channel", required=True, help="Unix socket path of the bus")
     parser.add_argument("--bitrate", type=int, default=0,
                         help="pace the bus at this bit rate [bit/s] (default 0: unpaced)")
+    parser.add_argument("--priority", type=int, default=0, metavar="N",
+                        help="run under SCHED_FIFO priority N (default 0: SCHED_OTHER)")
     parser.add_argument("--quiet", action="store_true", help="print nothing")
 
 

@@ -64,7 +64,8 @@ class IpcBus(can.BusABC):
         self.channel = str(channel)
         self.channel_info = f"nsbc_ipc broker at {channel}"
         self._fd = bool(fd)
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         self._tx = bytearray(RECORD_SIZE)
         self._rx = bytearray(RECORD_SIZE)
         self._rx_view = memoryview(self._rx)
@@ -74,8 +75,8 @@ class IpcBus(can.BusABC):
             self._sock.connect(str(channel))
             RECORD.pack_into(self._tx, 0, 0.0, HELLO_ID,
                              HELLO_RECEIVE_OWN if receive_own_messages else 0, 0, 0, b"")
-            self._sock.send(self._tx)
-            n = self._sock.recv_into(self._rx)
+            self._sock.sendall(self._tx)
+            n = self._sock.recv_into(self._rx, RECORD_SIZE, socket.MSG_WAITALL)
         except OSError as exc:
             self._sock.close()
             raise can.CanInitializationError(
@@ -115,7 +116,7 @@ class IpcBus(can.BusABC):
                  | (FLAG_ESI if msg.error_state_indicator else 0))
         RECORD.pack_into(self._tx, 0, 0.0, msg.arbitration_id, flags, dlc, 0, msg.data)
         try:
-            self._sock.send(self._tx)
+            self._sock.sendall(self._tx)
         except OSError as exc:
             raise can.CanOperationError(f"nsbc_ipc: send failed: {exc}") from exc
 
@@ -129,7 +130,12 @@ class IpcBus(can.BusABC):
             self._sock.settimeout(timeout)
             self._timeout = timeout
         try:
-            n = self._sock.recv_into(self._rx)
+            n = self._sock.recv_into(self._rx, RECORD_SIZE, socket.MSG_WAITALL)
+            while 0 < n < RECORD_SIZE:  # the rest of a record is on its way: wait for it
+                self._sock.settimeout(None)
+                self._timeout = -1.0
+                n += self._sock.recv_into(self._rx_view[n:], RECORD_SIZE - n,
+                                          socket.MSG_WAITALL)
         except (TimeoutError, BlockingIOError):  # timeout 0 makes the socket non-blocking
             return None, False
         except OSError as exc:

@@ -1,4 +1,4 @@
-"""The broker's wire record: one CAN frame per ``SOCK_SEQPACKET`` packet.
+"""The broker's wire record: one CAN frame per fixed-size record on a stream socket.
 
 Layout (little-endian, :data:`RECORD_SIZE` = 80 bytes)::
 

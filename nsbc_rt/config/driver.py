@@ -49,6 +49,9 @@ class CanConfig:
         heartbeat has arrived for this long [s].
     gateway_ramp_mps
         Speed of the gateway's own ramp to zero [m/s].
+    gateway_drive_wait_s
+        How long past its tick the gateway waits for a late drive frame before it
+        holds the previous one [s] (less than a sample period).
     """
 
     interface: str = "nsbc_ipc"
@@ -64,6 +67,7 @@ class CanConfig:
     heartbeat_s: float = 0.1
     gateway_watchdog_s: float = 0.05
     gateway_ramp_mps: float = 0.1
+    gateway_drive_wait_s: float = 0.0005
 
     def bus_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``can.Bus`` for these settings."""
@@ -111,6 +115,9 @@ def parse_can(section: Section, sample_rate_hz: float) -> CanConfig:
                                           what=f"between two sample periods ({2 * period} s) "
                                                "and 10 s"),
         gateway_ramp_mps=section.positive("gateway_ramp_mps", 0.1),
+        gateway_drive_wait_s=section.number("gateway_drive_wait_s", 0.5 * period,
+                                            check=lambda v: 0 <= v < period,
+                                            what=f">= 0 and < the sample period {period} s"),
     )
     if not can.interface or not can.channel:
         raise section.error("interface" if not can.interface else "channel",
