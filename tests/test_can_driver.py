@@ -197,10 +197,14 @@ def test_incomplete_and_out_of_order_parts(rig):
     gateway.sample(12, 2, 2, 0.002, parts="a")
     gateway.sample(11, 1, 1, 0.001, parts="d")   # older than the half sample held
     gateway.sample(12, 2, 2, 0.002, parts="d")
+    m = driver.read()  # sample 11 is lost: bridged first, one read per sample
+    assert m[MEAS_SAMPLE] == 11 and int(m[MEAS_STATUS]) & STATUS_BRIDGED
+    assert m[MEAS_TABLE_ACCEL] == 0.0
     m = driver.read()
-    assert m[MEAS_SAMPLE] == 12
+    assert m[MEAS_SAMPLE] == 12 and m[MEAS_TABLE_ACCEL] == pytest.approx(2.0)
     stats = driver.statistics()
     assert stats["incomplete"] == 1 and stats["out_of_order"] == 1 and stats["missing"] == 1
+    assert stats["bridged"] == 1
 
 
 def test_short_gaps_are_bridged_long_ones_stop_the_counter(rig):
@@ -218,7 +222,7 @@ def test_short_gaps_are_bridged_long_ones_stop_the_counter(rig):
     # the drive frames answer the bridged samples' counters
     assert [d["SampleCounter"] for d in gateway.drives() if d["id"] == 0x100][:3] == [
         100, 101, 102]
-    gateway.sample(110, 2.0, 2.0, 0.020)  # back: resynchronised
+    gateway.sample(110, 2.0, 2.0, 0.020)  # back after the limit: resynchronised
     m = driver.read()
     assert m[MEAS_SAMPLE] == 110 and m[MEAS_STATUS] == 0
     stats = driver.statistics()

@@ -21,10 +21,10 @@ Checks, each counted (:meth:`CanDriver.statistics`):
   one (and a quarter period after ``read`` was called, longer if the process itself
   was stalled past the deadline) is bridged (``bridged``): the reading is held or
   extrapolated, its counter advances and ``STATUS_BRIDGED`` is set; at most
-  ``bridge_samples`` in a row.
-  After that the reading stops advancing (``no_reading``) and the supervisor's
-  sensor-timeout check ramps the table down.  Samples skipped when a later one
-  arrives first are ``missing``;
+  ``bridge_samples`` in a row.  A sample lost while the next one arrives is bridged
+  the same way, one read per lost sample, before the next is delivered (counted
+  ``missing`` and ``bridged``).  After that the reading stops advancing
+  (``no_reading``) and the supervisor's sensor-timeout check ramps the table down;
 - the accelerometers' mean is the table acceleration; if they differ by more than
   ``accel_disagree_mps2`` the reading has ``STATUS_SENSOR_DISAGREE`` (``disagree``);
 - a gateway fault (watchdog latched, fault frame) sets ``STATUS_GATEWAY_FAULT``.
@@ -148,6 +148,8 @@ class CanDriver(Driver):
         self._hb_every = max(1, round(config.heartbeat_s * self.sample_rate_hz))
         self._round_trip = np.zeros(max(1, int(latency_capacity)), dtype=np.int64)
         self._n_round_trip = 0
+        self._run_round_trip = 0
+        self._run_base = np.zeros_like(self.counters)
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -158,6 +160,7 @@ class CanDriver(Driver):
         self._deadline_ns = time.monotonic_ns() + self._timeout_ns
         self._bridged_run = 0
         self._pend_valid = False
+        self._stashed = False
         self._pend_counter = 0
         self._pend_have = 0
         self._pend_a1 = self._pend_a2 = self._pend_status = self._pend_disp = 0
@@ -180,6 +183,8 @@ class CanDriver(Driver):
         what python-can does per received frame (one ``pycan.Message``) and Python
         numbers.  Never raises for a missing frame.
         """
+        if self._stashed:  # a newer sample is in: first bridge the ones it skipped
+            return self._next_after_gap()
         now = time.monotonic_ns()
         deadline = self._deadline_ns
         if deadline < now + self._min_wait_ns:
@@ -269,8 +274,29 @@ class CanDriver(Driver):
             self._pend_disp = fields[0]
         if self._pend_have != 3:
             return False
-        self._deliver(counter)
+        if self._synced and not self._lost:
+            self._stashed = True  # complete; delivered now or after bridging a gap
+            self._next_after_gap()
+        else:
+            self._deliver(counter)
         return True
+
+    def _next_after_gap(self) -> np.ndarray:
+        """The complete sample waiting in the pending slot, or a bridge before it.
+
+        Samples lost in between (the next one arrived first) are bridged one per
+        read, up to ``bridge_samples``; then the waiting sample is delivered (and
+        the rest counted ``missing``).  Real-time.
+        """
+        ahead = (self._pend_counter - self._last16) & 0xFFFF
+        if ahead > 1 and self._bridged_run < self.config.bridge_samples:
+            self.counters[C_MISSING] += 1
+            self._bridge()
+            self._deadline_ns = time.monotonic_ns() + self._timeout_ns
+            return self._measurement
+        self._stashed = False
+        self._deliver(self._pend_counter)
+        return self._measurement
 
     def _deliver(self, counter: int) -> None:
         """Both frames of sample ``counter`` are in: fill the measurement.  Real-time."""
@@ -279,7 +305,7 @@ class CanDriver(Driver):
         if self._synced:
             ahead = (counter - self._last16) & 0xFFFF
             if ahead > 1 and not self._lost:
-                c[C_MISSING] += ahead - 1
+                c[C_MISSING] += ahead - 1  # beyond the bridge limit
             self._sample += ahead
         else:
             self._sample = counter
@@ -321,19 +347,25 @@ class CanDriver(Driver):
         if not self._synced:
             return m
         if self._bridged_run < self.config.bridge_samples and not self._lost:
-            self._bridged_run += 1
-            self.counters[C_BRIDGED] += 1
-            if self.config.bridge == "extrapolate":
-                m[MEAS_TABLE_ACCEL] += self._slope_accel
-                m[MEAS_TABLE_DISP] += self._slope_disp
-            self._sample += 1
-            self._last16 = (self._last16 + 1) & 0xFFFF
-            m[MEAS_SAMPLE] = self._sample
-            m[MEAS_STATUS] = int(m[MEAS_STATUS]) | STATUS_BRIDGED
+            self._bridge()
         else:
             self._lost = True
             self.counters[C_NO_READING] += 1
         return m
+
+    def _bridge(self) -> None:
+        """Predict the next sample (hold or extrapolate); its counter advances.  Real-time."""
+        m = self._measurement
+        self._bridged_run += 1
+        self._fresh = False
+        self.counters[C_BRIDGED] += 1
+        if self.config.bridge == "extrapolate":
+            m[MEAS_TABLE_ACCEL] += self._slope_accel
+            m[MEAS_TABLE_DISP] += self._slope_disp
+        self._sample += 1
+        self._last16 = (self._last16 + 1) & 0xFFFF
+        m[MEAS_SAMPLE] = self._sample
+        m[MEAS_STATUS] = int(m[MEAS_STATUS]) | STATUS_BRIDGED
 
     def write(self, drive_m: float) -> None:
         """Send DRIVE_CMD u[k] = ``drive_m`` [m] answering the last sample; heartbeat.
@@ -364,22 +396,33 @@ class CanDriver(Driver):
             except pycan.CanError:
                 self.counters[C_TX_ERRORS] += 1
 
+    def mark_run_start(self) -> None:
+        """A run starts: :meth:`statistics` counts from here.  Not per sample."""
+        self._run_base = self.counters.copy()
+        self._run_round_trip = self._n_round_trip
+
     # ------------------------------------------------------------------ not per sample
     def statistics(self) -> dict[str, Any]:
-        """Counters (see :data:`COUNTERS`), the gateway's state, round-trip percentiles."""
-        stats: dict[str, Any] = {name: int(self.counters[i]) for i, name in enumerate(COUNTERS)}
+        """Counters since the run start (see :data:`COUNTERS`; before any run: since
+        the driver opened), the gateway's state, round-trip percentiles [us]."""
+        counts = self.counters - self._run_base
+        stats: dict[str, Any] = {name: int(counts[i]) for i, name in enumerate(COUNTERS)}
         stats["gateway_state"] = int(self._gateway_state)
-        trips = self.round_trips_us()
+        trips = self.round_trips_us(since_run_start=True)
         if trips.size:
             stats["round_trip_us"] = {"p50": float(np.percentile(trips, 50)),
                                       "p99": float(np.percentile(trips, 99)),
                                       "max": float(trips.max()), "n": int(trips.size)}
         return stats
 
-    def round_trips_us(self) -> np.ndarray:
-        """The kept round trips, sensor sample complete -> drive frame sent [us] (a copy)."""
-        n = min(self._n_round_trip, self._round_trip.size)
-        return self._round_trip[:n] * 1e-3
+    def round_trips_us(self, since_run_start: bool = False) -> np.ndarray:
+        """The kept round trips, sensor sample complete -> drive frame sent [us] (a copy),
+        oldest first."""
+        size = self._round_trip.size
+        first = self._run_round_trip if since_run_start else 0
+        first = max(first, self._n_round_trip - size)
+        index = np.arange(first, self._n_round_trip) % size
+        return self._round_trip[index] * 1e-3
 
     def _close(self) -> None:
         if self._own_bus:

@@ -248,7 +248,9 @@ class Gateway:
         c[G_DRIVES] += 1
         raw, counter, _ = packer.unpack(data)
         behind = (k16 - counter) & 0xFFFF  # 0: answers the last sample sent
-        answered = self.sample - (behind if behind < 0x8000 else behind - 0x10000)
+        if behind >= 0x8000:  # ahead of us: the controller bridged samples we did send late
+            behind = 0
+        answered = self.sample - behind
         if answered <= self._command_counter:
             c[G_STALE] += 1
             return

@@ -51,7 +51,9 @@ class CanConfig:
         Speed of the gateway's own ramp to zero [m/s].
     gateway_drive_wait_s
         How long past its tick the gateway waits for a late drive frame before it
-        holds the previous one [s] (less than a sample period).
+        holds the previous one [s].  Less than a period keeps the gateway on its
+        clock as hardware would be; longer lets the simulated table wait out a
+        stalled host (the HIL config: this VM stalls processes for tens of ms).
     """
 
     interface: str = "nsbc_ipc"
@@ -116,8 +118,8 @@ def parse_can(section: Section, sample_rate_hz: float) -> CanConfig:
                                                "and 10 s"),
         gateway_ramp_mps=section.positive("gateway_ramp_mps", 0.1),
         gateway_drive_wait_s=section.number("gateway_drive_wait_s", 0.5 * period,
-                                            check=lambda v: 0 <= v < period,
-                                            what=f">= 0 and < the sample period {period} s"),
+                                            check=lambda v: 0 <= v <= 1.0,
+                                            what="between 0 and 1 s"),
     )
     if not can.interface or not can.channel:
         raise section.error("interface" if not can.interface else "channel",
