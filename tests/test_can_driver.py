@@ -281,3 +281,8 @@ def test_a_bus_that_cannot_be_opened_names_interface_and_channel():
     with pytest.raises(DriverError, match="interface 'no_such_iface', channel 'can9'"):
         open_driver("can", sample_rate_hz=1000.0,
                     can=CanConfig(interface="no_such_iface", channel="can9"))
+
+
+def test_the_frame_table_in_the_docs_is_the_dbcs():
+    doc = (DEFAULT_DBC.parents[2] / "docs" / "CAN.md").read_text()
+    assert frame_table() in doc

@@ -179,17 +179,169 @@ def _check_complete_log(summary: dict, n_reference: int) -> dict:
     return run
 
 
+def _report(label: str, summary: dict, offline, driver: dict) -> None:
+    trips = driver.get("round_trip_us", {})
+    print(f"\n{label}: S_f {summary['S_f']:.2f} (in-process {offline.S_f:.2f}), S_t "
+          f"{summary['S_t']:.2f} (in-process {offline.S_t:.2f}); driver: samples "
+          f"{driver['samples']}, bridged {driver['bridged']}, missing {driver['missing']}, "
+          f"no_reading {driver['no_reading']}, stale {driver['stale']}, round trip p50/p99/max "
+          f"{trips.get('p50', 0):.0f}/{trips.get('p99', 0):.0f}/{trips.get('max', 0):.0f} us")
+
+
 @pytest.mark.parametrize("scale", [0.2, 0.8])
 def test_hil_kobe_nsbc_matches_the_in_process_simulation(rig, kobe, scale):
     path, record = kobe
     reference, offline = _offline(rig.config, record, scale, "nsbc")
     summary = rig.run(path, scale)
-    print(f"HIL NSBC {scale}: S_f {summary['S_f']:.2f} (in-process {offline.S_f:.2f}), "
-          f"S_t {summary['S_t']:.2f} (in-process {offline.S_t:.2f})")
     assert summary["returncode"] == 0 and summary["state"] == "IDLE", summary
     run = _check_complete_log(summary, reference.accel_mps2.size)
     driver = run["run_end"]["driver"]
-    print(f"driver counters: {driver}")
-    assert driver["samples"] > 0.99 * run["sample"].size
+    _report(f"HIL NSBC/LM1 {scale:.0%}", summary, offline, driver)
+    # nearly every sample came over the bus (a few bridged through this VM's stalls)
+    assert driver["samples"] >= 0.99 * run["sample"].size
+    assert driver["crc_errors"] == driver["unknown_ids"] == 0
     assert summary["S_f"] >= 97.5
     assert abs(summary["S_f"] - offline.S_f) <= 1.0
+
+
+def test_hil_kobe_ibc_collapses(rig, kobe):
+    path, record = kobe
+    _, offline = _offline(rig.config, record, 0.8, "ibc")
+    summary = rig.run(path, 0.8, controller="ibc")
+    run = read_run(summary["log"])
+    _report("HIL IBC/LM1 80%", summary, offline, run["run_end"]["driver"])
+    if summary["state"] == "FAULT":
+        rig.cli("clear")
+    # NOTES.md 2: IBC/LM1 at 80 % ~ 22.6 %; the collapse, not the digit, is the point
+    assert offline.S_f < 50
+    assert summary["S_f"] < 50
+    assert abs(summary["S_f"] - offline.S_f) <= 10
+
+
+def test_hil_one_percent_dropped_sensor_frames(rig, kobe):
+    path, record = kobe
+    reference, offline = _offline(rig.config, record, 0.8, "nsbc")
+    sent_before = rig.stop_plant()
+    rig.start_plant("--drop-fraction", "0.01", "--seed", "11")
+    try:
+        summary = rig.run(path, 0.8)
+    finally:
+        gateway = rig.stop_plant()
+        rig.start_plant()
+    assert sent_before["sensor_frames_sent"] > 0
+    assert summary["returncode"] == 0 and summary["state"] == "IDLE", summary
+    run = _check_complete_log(summary, reference.accel_mps2.size)
+    driver = run["run_end"]["driver"]
+    _report("HIL NSBC/LM1 80%, 1 % sensor frames dropped", summary, offline, driver)
+    dropped = gateway["frames_dropped"] / (gateway["frames_dropped"] +
+                                           gateway["sensor_frames_sent"])
+    assert 0.007 < dropped < 0.013
+    # a sample loses one of its two frames with probability ~2 %: each such sample is
+    # bridged (when the next one arrives, or on the timeout when the gateway waits for it)
+    lost = run["sample"].size - driver["samples"]
+    assert lost >= 0.01 * run["sample"].size
+    assert driver["bridged"] + driver["no_reading"] >= lost - 2  # each read: one of the three
+    assert summary["S_f"] > offline.S_f - 1.0
+
+
+def test_hil_silent_bus_ramps_down_within_the_configured_samples(rig, kobe):
+    path, _ = kobe
+    config = rig.config
+    limit = config.driver.can.bridge_samples + config.safety.sensor_timeout_samples
+    rig.stop_plant()
+    rig.start_plant("--silent-at", "4", "--silent-for", "30")
+    try:
+        summary = rig.run(path, 0.2)
+    finally:
+        gateway = rig.stop_plant()
+        rig.start_plant()
+    run = read_run(summary["log"])
+    assert summary["state"] == "FAULT" and summary["faults"] == ["SENSOR_TIMEOUT"], summary
+    faults = [e for e in run["events"] if e["type"] == "fault"]
+    assert len(faults) == 1 and faults[0]["faults"] == ["SENSOR_TIMEOUT"]
+    trip = faults[0]["trip_sample"]
+    # silence: from there on the table acceleration is the held (bridged) reading
+    accel = run["table_accel"][:trip + 1]
+    changed = np.flatnonzero(np.diff(accel) != 0.0)
+    silent_from = int(changed[-1]) + 2 if changed.size else 0
+    print(f"\nsilent bus: silence from sample {silent_from}, fault at {trip} "
+          f"({trip - silent_from} samples; limit {limit}); gateway silent "
+          f"{gateway['silent_ticks']} ticks; driver {run['run_end']['driver']}")
+    assert 3000 < silent_from < trip
+    assert trip - silent_from <= limit + 1
+    assert run["run_end"]["driver"]["bridged"] >= config.driver.can.bridge_samples
+    assert gateway["silent_ticks"] > 0
+    # ramped down: the drive ends at zero, the run ended
+    assert run["complete"] and run["drive"][-1] == 0.0
+    cleared = rig.cli("clear", "--json")
+    assert cleared.returncode == 0, cleared.stderr
+
+
+def test_hil_daemon_killed_the_gateway_watchdog_takes_the_table_to_zero(rig, kobe):
+    import can
+
+    path, _ = kobe
+    can_config = rig.config.driver.can
+    with can.Bus(interface=rig.interface, channel=rig.channel) as listener:
+        player = subprocess.Popen([*cli(), "run", str(path), "--scale", "0.8", "--json",
+                                   "--quiet", "--config", str(rig.config_path)],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            deadline = time.monotonic() + 120
+            while True:  # into the strong motion
+                status = json.loads(rig.cli("status", "--json").stdout)
+                if status["state"] == "RUNNING" and status["sample"] > 9000:
+                    break
+                assert time.monotonic() < deadline, status
+                time.sleep(0.3)
+            while listener.recv(timeout=0) is not None:
+                pass
+            for pid in [rig.daemon.pid, *rig.daemon_children]:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+            killed = time.monotonic()
+            rig.daemon.wait(timeout=30)
+            fault_at = None
+            disp: list[tuple[float, float]] = []
+            while time.monotonic() - killed < 12:
+                msg = listener.recv(timeout=1)
+                if msg is None:
+                    continue
+                now = time.monotonic() - killed
+                if msg.arbitration_id == 0x010 and fault_at is None:
+                    fault_at = now
+                elif msg.arbitration_id == 0x081:
+                    disp.append((now, int.from_bytes(msg.data[:4], "little", signed=True)
+                                 * 1e-8))
+        finally:
+            _stop(player, signal.SIGKILL)
+    times, values = np.array(disp).T
+    moving = np.abs(values[times < 0.2]).max()
+    print(f"\nSIGKILL: gateway fault frame after {fault_at:.3f} s; table at "
+          f"{1000 * moving:.1f} mm, {1000 * np.abs(values[-100:]).max():.3f} mm 12 s later")
+    assert fault_at is not None and fault_at < can_config.gateway_watchdog_s + 1.0
+    assert moving > 0.002  # it was moving when the controller died
+    settle = moving / can_config.gateway_ramp_mps + 3.0  # the ramp, then the table settles
+    after = values[times > settle]
+    assert after.size > 100 and np.abs(after).max() < 0.5e-3
+    gateway = rig.stop_plant()
+    assert gateway["latched"] and gateway["output_m"] == 0.0 and gateway["watchdog_trips"] >= 1
+
+
+def test_hil_over_vcan0_where_socketcan_exists(tmp_path, kobe):
+    if not Path("/sys/class/net/vcan0").exists():
+        pytest.skip("SocketCAN vcan0 is absent on this machine (no CAN support in the "
+                    "kernel: `ip link add vcan0 type vcan` fails); the same HIL runs over the "
+                    "nsbc_ipc bus above")
+    path, record = kobe
+    rig = Rig(tmp_path, interface="socketcan", channel="vcan0")
+    try:
+        rig.start_plant()
+        rig.start_daemon()
+        reference, offline = _offline(rig.config, record, 0.2, "nsbc")
+        summary = rig.run(path, 0.2)
+        run = _check_complete_log(summary, reference.accel_mps2.size)
+        _report("HIL NSBC/LM1 20% over vcan0", summary, offline, run["run_end"]["driver"])
+        assert summary["S_f"] >= 97.5 and abs(summary["S_f"] - offline.S_f) <= 1.0
+    finally:
+        rig.close()
