@@ -10,14 +10,13 @@ All in one run, one after the other:
    takes the difference.  On the cross-process ``nsbc_ipc`` bus (broker paced at
    1 Mbit/s, and unpaced), and, as the baseline, python-can's in-process
    ``virtual`` interface (sender thread in this process).
-3. **Loop round trip at 1 kHz**: this process is the gateway (sensor frames of
-   sample k every 1 ms from a :class:`~nsbc_rt.rt.loop.Pacer`); a child process is
-   the controller, the real :class:`~drivers.can.backend.CanDriver` with the NSBC
-   controller step between ``read`` and ``write``.  Reported: the driver's round
-   trip (sample complete -> drive frame sent) and the gateway's (sensor frame sent
-   -> drive frame received).
-4. **Bus load** of classic CAN at 1 Mbit/s from the DBC's frames and rates
+3. **Bus load** of classic CAN at 1 Mbit/s from the DBC's frames and rates
    (worst-case stuffing and nominal), and the load the paced broker measured.
+
+The loop round trip (sensor sample complete -> drive frame sent, in the daemon's
+hard loop with the NSBC step) is measured by the driver on every sample of a real
+HIL run and logged in the run's ``run_end`` event; ``tests/test_hil_can.py``
+prints it (``pytest -s``).
 
 Run::
 
@@ -124,76 +123,6 @@ def stop(proc: subprocess.Popen) -> str:
     return out
 
 
-_CONTROLLER = """
-import gc, json, os, sys, time
-from drivers.base import open_driver
-from nsbc_rt.config import load_config
-from nsbc_rt.config.driver import CanConfig
-from nsbc_rt.control.design import design_from_config
-from nsbc_rt.rt.controller import NsbcController
-channel, seconds, priority = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
-config = load_config('configs/paper-sim.toml')
-ctl = NsbcController(design_from_config(config, 'nsbc', 'LM1'))
-ctl.step(0.0, 0.0, 0.0, 0.0)
-driver = open_driver('can', sample_rate_hz=1000.0,
-                     can=CanConfig(interface='nsbc_ipc', channel=channel, timeout_periods=20.0))
-if priority:
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-gc.freeze()
-end = time.monotonic() + seconds
-while time.monotonic() < end:
-    m = driver.read()
-    driver.write(ctl.step(0.0, 0.0, 0.0, m[0]) * 0.0)
-print(json.dumps(driver.statistics()))
-driver.close()
-"""
-
-
-def round_trip(channel: str, seconds: float, priority: int) -> dict:
-    from nsbc_rt.rt.loop import Pacer
-
-    p = load_protocol()
-    pa, pd, pdr = p["SENSOR_ACCEL"], p["SENSOR_DISP"], p["DRIVE_CMD"]
-    bus = can.Bus(interface="nsbc_ipc", channel=channel)
-    controller = subprocess.Popen([sys.executable, "-c", _CONTROLLER, channel, str(seconds),
-                                   str(priority)], stdout=subprocess.PIPE, text=True, cwd=REPO)
-    if priority:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, priority - 1)))
-    a_msg = can.Message(arbitration_id=pa.frame_id, is_extended_id=False, data=bytearray(8))
-    d_msg = can.Message(arbitration_id=pd.frame_id, is_extended_id=False, data=bytearray(8))
-    sent_ns = np.zeros(1 << 16, dtype=np.int64)
-    rtt = []
-    pacer = Pacer(1_000_000, 20_000)
-    time.sleep(3.0)  # the controller's imports and compilation
-    pacer.start()
-    end = time.monotonic() + seconds - 4.0
-    k = 0
-    while time.monotonic() < end:
-        pacer.wait()
-        while (msg := bus.recv(0.0)) is not None:
-            if msg.arbitration_id == pdr.frame_id and pdr.crc_ok(msg.data):
-                counter = pdr.unpack(msg.data)[1]
-                rtt.append((time.monotonic_ns() - sent_ns[counter]) / 1e3)
-        k16 = k & 0xFFFF
-        pa.pack_into(a_msg.data, 0.0, 0.0, k16, 0)
-        pd.pack_into(d_msg.data, 0.0, k16)
-        sent_ns[k16] = time.monotonic_ns()
-        bus.send(a_msg)
-        bus.send(d_msg)
-        pacer.finish_cycle()
-        k += 1
-    if priority:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    out, _ = controller.communicate(timeout=60)
-    bus.shutdown()
-    stats = json.loads(out.strip().splitlines()[-1])
-    # the first second is the start-up transient (controller joining)
-    return {"gateway_sensor_sent_to_drive_received_us": percentiles(np.array(rtt[1000:])),
-            "driver_sample_complete_to_drive_sent_us": stats.get("round_trip_us"),
-            "driver_counters": {k: v for k, v in stats.items() if isinstance(v, int) and v},
-            "samples_sent": k}
-
-
 def bus_load() -> dict:
     p = load_protocol()
     per_second = {"SENSOR_ACCEL": 1000, "SENSOR_DISP": 1000, "DRIVE_CMD": 1000,
@@ -242,11 +171,6 @@ def main() -> int:
             virtual_rx, n, lambda: threading.Thread(target=sender, daemon=True).start())
         virtual_rx.shutdown()
         virtual_tx.shutdown()
-        channel = f"{folder}/loop"
-        broker = start_broker(channel, 1_000_000, args.priority + 5 if args.priority else 0)
-        result["round_trip_1kHz_paced_1Mbit"] = round_trip(channel, args.duration + 4.0,
-                                                           args.priority)
-        result["broker_after_round_trip"] = stop(broker).strip().splitlines()[-1]
     result["load_average_after"] = os.getloadavg()
     text = json.dumps(result, indent=2)
     print(text)

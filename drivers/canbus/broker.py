@@ -172,7 +172,7 @@ class Broker:
                 continue
             node.received += 1
             if self.bitrate:
-                node.queue.append(record)
+                node.queue.append((time.monotonic_ns(), record))
             else:
                 self._deliver(node, record)
         del inbox[:whole]
@@ -208,31 +208,36 @@ class Broker:
             return
         del node.outbox[:sent]
 
-    def _deliver(self, sender: _Node, record: bytearray) -> None:
-        """The frame ended on the bus now: stamp it and hand it to every listener."""
-        HEADER.pack_into(record, 0, time.time(), *HEADER.unpack_from(record)[1:])
+    def _deliver(self, sender: _Node, record: bytearray, end_ns: int | None = None) -> None:
+        """The frame ended on the bus (now, or at ``end_ns``): stamp it, hand it to all."""
+        stamp = time.time()
+        if end_ns is not None:
+            stamp += (end_ns - time.monotonic_ns()) * 1e-9
+        HEADER.pack_into(record, 0, stamp, *HEADER.unpack_from(record)[1:])
         self.frames += 1
         for node in list(self._nodes.values()):
             if node.hello and (node is not sender or node.receive_own):
                 self._send(node, record)
 
     # ------------------------------------------------------------------ paced bus
-    def _arbitrate(self, now_ns: int) -> None:
+    def _arbitrate(self) -> None:
         """Put the winning pending frame on the wire (lowest id among the queue heads)."""
         best: _Node | None = None
         best_id = 0
         for node in self._nodes.values():
             if node.queue:
-                can_id = HEADER.unpack_from(node.queue[0])[1]
+                can_id = HEADER.unpack_from(node.queue[0][1])[1]
                 if best is None or can_id < best_id:
                     best, best_id = node, can_id
         if best is None:
             return
-        record = best.queue.popleft()
+        arrived, record = best.queue.popleft()
         flags, dlc = record[12], record[13]
         bits = frame_bits(dlc, bool(flags & FLAG_EXTENDED))
         duration = bits * 1_000_000_000 // self.bitrate
-        start = max(now_ns, self._bus_free_ns)
+        # on the wire from when it was queued or the bus went free, whichever is later:
+        # the broker's own processing time does not stretch the bus
+        start = max(arrived, self._bus_free_ns)
         self._in_flight = (best, record, start + duration)
         self.busy_ns += duration
 
@@ -264,8 +269,8 @@ class Broker:
             self._in_flight = None
             self._bus_free_ns = end
             if node.sock.fileno() in self._nodes:
-                self._deliver(node, record)
-        self._arbitrate(time.monotonic_ns())
+                self._deliver(node, record, end)
+        self._arbitrate()
 
     def serve(self) -> None:
         """Relay frames until :meth:`stop` (or SIGTERM/SIGINT in :func:`main`)."""
