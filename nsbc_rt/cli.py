@@ -389,6 +389,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--json", action="store_true", help="one JSON object")
     rep.add_argument("--plots", metavar="DIR", help="write paper-style PNGs")
     rep.set_defaults(func=cmd_report)
+
+    from nsbc_rt.sysid.command import add_parser as add_identify
+
+    add_identify(sub, DEFAULT_CONFIG)
     return parser
 
 

@@ -26,6 +26,9 @@ degree 2) and ``G0a = s^2 G0d``:
   part of the delay (modified z-transform), so that on a linear plant the
   nonlinear signal ``sigma = y - y_bar`` is at round-off.
 * **Optional error feedback** ``K_e = g F_sigma / G0a`` on ``e = r_acc - y``.
+* **Open loop** (mode ``"open_loop"``, for identification): the drive is the
+  reference displacement, ``u = r_disp`` (q0 = 1, no remainder, K_sigma = 0,
+  no K_e); the model acceleration and sigma are still computed, for the log.
 
 Sample timing: the sensor sample k is taken at t = kT as the right limit, the
 drive u[k] written right after it and held until (k+1)T; the table sees it
@@ -48,6 +51,9 @@ from nsbc_rt.errors import ModelError
 #: tolerance below which a delay in samples is treated as an integer
 DELAY_ROUND_TOL = 1e-9
 
+#: controller modes :func:`design_controller` accepts
+CONTROLLER_MODES = ("ibc", "nsbc", "open_loop")
+
 
 @dataclass(frozen=True)
 class ControllerDesign:
@@ -56,7 +62,7 @@ class ControllerDesign:
     Attributes
     ----------
     mode
-        ``"ibc"`` (K_sigma = 0) or ``"nsbc"``.
+        ``"ibc"`` (K_sigma = 0), ``"nsbc"`` or ``"open_loop"`` (drive = r_disp).
     model
         The linear model it inverts.
     sample_rate_hz
@@ -270,7 +276,8 @@ def design_controller(model: LinearModel, sample_rate_hz: float, mode: str = "ns
     sample_rate_hz
         Loop rate [Hz].
     mode
-        ``"nsbc"`` or ``"ibc"`` (K_sigma = 0).
+        ``"nsbc"``, ``"ibc"`` (K_sigma = 0) or ``"open_loop"`` (drive =
+        reference displacement: q0 = 1, no other term; for identification).
     filter_band_hz, filter_order
         F_sigma: Butterworth band-pass band [Hz] and order.
     error_feedback_gain
@@ -281,8 +288,9 @@ def design_controller(model: LinearModel, sample_rate_hz: float, mode: str = "ns
     ModelError
         If the model cannot be inverted or the filter is impossible at this rate.
     """
-    if mode not in ("ibc", "nsbc"):
-        raise ModelError(f"controller mode must be 'ibc' or 'nsbc', not {mode!r}")
+    if mode not in CONTROLLER_MODES:
+        raise ModelError(f"controller mode must be one of {', '.join(CONTROLLER_MODES)}, "
+                         f"not {mode!r}")
     check_invertible(model)
     nyquist = sample_rate_hz / 2.0
     if not 0 < filter_band_hz[0] < filter_band_hz[1] < nyquist:
@@ -295,9 +303,13 @@ def design_controller(model: LinearModel, sample_rate_hz: float, mode: str = "ns
     # K_sigma = -F_sigma / G0a
     sigma_sos = _tustin_sos(zeros, poles, -gain, sample_rate_hz)
     sigma_pole_radius = float(np.max(np.abs(scipy.signal.sos2zpk(sigma_sos)[1])))
-    if mode == "ibc":
+    if mode in ("ibc", "open_loop"):
         sigma_sos = sigma_sos.copy()
         sigma_sos[:, :3] = 0.0
+    if mode == "open_loop":  # u = r_disp: the feedforward is the identity on displacement
+        q2, q1, q0 = 0.0, 0.0, 1.0
+        feedforward_sos = np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
+        error_feedback_gain = 0.0
     error_sos = None
     if error_feedback_gain > 0:
         error_sos = _tustin_sos(zeros, poles, error_feedback_gain * gain, sample_rate_hz)

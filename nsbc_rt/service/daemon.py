@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from nsbc_rt.config import Config, load_config
-from nsbc_rt.control.design import design_from_config
+from nsbc_rt.control.design import CONTROLLER_MODES, design_from_config
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.rt.controller import pack_design
 from nsbc_rt.rt.ring import EventRing, SampleRing
@@ -284,8 +284,9 @@ class Daemon:
         arrays, metadata = decode_load_payload(payload, self.config.sample_rate_hz)
         config = self.config
         mode, model = metadata["controller"], metadata["model"]
-        if mode not in ("ibc", "nsbc"):
-            raise PayloadError(f"controller must be 'ibc' or 'nsbc', not {mode!r}")
+        if mode not in CONTROLLER_MODES:  # "open_loop": identification (nsbc-rt identify)
+            raise PayloadError(f"controller must be one of {', '.join(CONTROLLER_MODES)}, "
+                               f"not {mode!r}")
         design = design_from_config(config, mode, model)  # ConfigError/ModelError: refused
         limits = config.safety
         peak_disp = float(np.max(np.abs(arrays["reference_disp"])))
