@@ -41,8 +41,9 @@ def config():
 
 @pytest.fixture(scope="module")
 def short_run(config):
-    """120 s at 10 mm on the simulated plant (sensor noise on), in process."""
-    return identify(config, IdentifyOptions(amplitude_mm=10.0, duration_s=120.0))
+    """120 s at 10 mm on the simulated plant (sensor noise on), in process, 40 s segments."""
+    return identify(config, IdentifyOptions(amplitude_mm=10.0, duration_s=120.0,
+                                            segment_s=40.0))
 
 
 @pytest.mark.parametrize("kernel", ["numba", "python"])
@@ -121,7 +122,8 @@ def test_cli_identify_json(tmp_path):
     out = tmp_path / "id"
     result = subprocess.run(
         [*cli(), "identify", "--config", str(PAPER), "--amplitude-mm", "2", "--duration",
-         "110", "--segment", "20", "--out", str(out), "--json"],
+         "110", "--segment", "20", "--out", str(out), "--json",
+         "--write-model", str(tmp_path / "snippet.toml")],
         capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
@@ -130,6 +132,7 @@ def test_cli_identify_json(tmp_path):
     assert len(summary["num"]) == 3 and len(summary["den"]) == 5
     for key in ("frf", "model", "plot", "summary"):
         assert Path(summary["files"][key]).is_file()
+    assert (tmp_path / "snippet.toml").read_text() == (out / "model.toml").read_text()
     bad = subprocess.run([*cli(), "identify", "--config", str(PAPER), "--amplitude-mm", "80",
                           "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr

@@ -41,8 +41,8 @@ def add_parser(sub, default_config: str) -> argparse.ArgumentParser:
     ident.add_argument("--band", type=_band, default=(0.1, 50.0), metavar="F1,F2",
                        help="excitation and fit band [Hz] (default 0.1,50)")
     ident.add_argument("--seed", type=int, default=0, help="seed of the drive (default 0)")
-    ident.add_argument("--segment", type=float, default=40.0, metavar="S",
-                       help="Welch segment length [s] (default 40)")
+    ident.add_argument("--segment", type=float, default=60.0, metavar="S",
+                       help="Welch segment length [s] (default 60)")
     ident.add_argument("--orders", type=_orders, default=(2, 4), metavar="NUM/DEN",
                        help="orders of the rational fit (default 2/4, as eq 28)")
     ident.add_argument("--fit-delay", action="store_true",
@@ -53,6 +53,9 @@ def add_parser(sub, default_config: str) -> argparse.ArgumentParser:
                        help="name of the [models.NAME] written to model.toml")
     ident.add_argument("--out", default="identify-out", metavar="DIR",
                        help="output folder (default identify-out)")
+    ident.add_argument("--write-model", metavar="FILE",
+                       help="also write the [models.NAME] TOML snippet (model.toml) to FILE, "
+                            "e.g. to append to a config")
     ident.add_argument("--daemon", action="store_true",
                        help="play it through the running daemon (real time) instead of in "
                             "process")
@@ -93,7 +96,13 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
-    write_outputs(result, args.out)
+    files = write_outputs(result, args.out)
+    if args.write_model:
+        from pathlib import Path
+
+        target = Path(args.write_model)
+        target.write_text(Path(files["model"]).read_text())
+        result.files["model_copy"] = str(target)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))

@@ -67,7 +67,7 @@ class IdentifyOptions:
     segment_s
         Welch segment length [s]: long enough for the sharpest feature (the
         storey's anti-resonance, ~0.1 Hz wide for the paper's plant; 20 s
-        segments bias c2 by ~+3 %, 40 s by < 1 %).
+        segments bias c2 by ~+3 %, 60 s by < 1 %; docs/IDENTIFICATION.md).
     num_order, den_order
         Orders of the rational fit (eq 28: 2/4).
     fit_delay
@@ -83,7 +83,7 @@ class IdentifyOptions:
     band_hz: tuple[float, float] = (0.1, 50.0)
     seed: int = 0
     taper_s: float = 2.0
-    segment_s: float = 40.0
+    segment_s: float = 60.0
     num_order: int = 2
     den_order: int = 4
     fit_delay: bool = False
