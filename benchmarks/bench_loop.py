@@ -430,7 +430,8 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
 
     Isolates what the paced loop's compute time is made of: the same RUNNING
     cycle (simulated plant, NSBC/LM1, rings) run hot, back to back; paced at
-    the config's rate with the loop's Pacer (sleep, then spin); and paced by a
+    the config's rate with the loop's Pacer (sleep, then spin), without and
+    with the loop's pre-warm (``[realtime] prewarm_ns``); and paced by a
     busy-wait that never lets the vCPU idle (SCHED_OTHER, so RT throttling
     does not stop it).  Not real-time itself; a diagnostic.
     """
@@ -463,7 +464,8 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
             loop.warm_up()
             loop._apply(Command.LOAD, State.LOADED, str(plan))
             loop.state = State.ARMED
-            for mode, priority in (("hot", 80), ("paced", 80), ("busy_wait", 0)):
+            for mode, priority in (("hot", 80), ("paced", 80), ("paced_prewarm", 80),
+                                   ("busy_wait", 0)):
                 loop._apply(Command.START, State.RUNNING, "")
                 settings = RtSettings(sched_fifo_priority=priority)
                 apply_rt_hygiene(settings)
@@ -473,6 +475,10 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
                     pacer.start()
                     for i in range(samples):
                         if mode == "paced":
+                            pacer.wait()
+                        elif mode == "paced_prewarm":
+                            pacer.sleep_before(loop.prewarm_ns)
+                            loop.prewarm()
                             pacer.wait()
                         elif mode == "busy_wait":
                             while clock() < pacer.deadline_ns:

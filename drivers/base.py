@@ -120,6 +120,15 @@ class Driver(abc.ABC):
         well under a sample period (no I/O that can block).
         """
 
+    def prewarm(self) -> None:  # noqa: B027 - optional hook, deliberately not abstract
+        """Touch the code and data the next :meth:`write` uses, changing nothing.
+
+        The hard loop may call this shortly before each deadline (``[realtime]
+        prewarm_ns``), so that the timed cycle that follows does not start with
+        cold caches.  It must leave every observable state of the driver as it
+        was.  The default does nothing.  Real-time: no allocation, no I/O.
+        """
+
     def _close(self) -> None:  # noqa: B027 - optional hook, deliberately not abstract
         """Release the backend's resources; called once by :meth:`close`."""
 

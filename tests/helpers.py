@@ -18,3 +18,77 @@ def cli() -> list[str]:
     """How to run this environment's ``nsbc-rt`` console script."""
     script = Path(sys.executable).with_name("nsbc-rt")
     return [str(script)] if script.exists() else [sys.executable, "-m", "nsbc_rt.cli"]
+
+
+def write_plan(path: Path, config, model: str = "LM1", scale: float = 1.0,
+               window_s: tuple[float, float] = (0.0, 4.0), controller: str = "nsbc") -> int:
+    """Write a daemon plan (design + synthetic reference) to ``path``; return its length."""
+    import numpy as np
+
+    from nsbc_rt.config import ReferenceConfig
+    from nsbc_rt.control.design import design_from_config
+    from nsbc_rt.records.prepare import prepare_reference
+    from nsbc_rt.records.synthetic import synthetic_record
+    from nsbc_rt.rt.controller import pack_design
+
+    reference = prepare_reference(synthetic_record(), config.sample_rate_hz, scale,
+                                  ReferenceConfig(window_s=window_s, pad_after_s=1.0))
+    np.savez(path, **pack_design(design_from_config(config, controller, model)),
+             reference_accel=reference.accel_mps2, reference_vel=reference.vel_mps,
+             reference_disp=reference.disp_m)
+    return reference.accel_mps2.size
+
+
+def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 1.0,
+                  samples_before: int = 50, kernel: str = "numba",
+                  prewarm: bool = False) -> tuple[dict, list[dict]]:
+    """Load, arm and start a short synthetic run in an in-process, unpaced HardLoop.
+
+    Each cycle is called directly (no pacing); with ``prewarm`` the loop's
+    pre-warm runs before every cycle, as it does in the paced loop.  Returns
+    the ring's rows by field name and the events.
+    """
+    import json
+
+    from nsbc_rt.rt.ring import SAMPLE_FIELDS, EventRing, SampleRing
+    from nsbc_rt.service import control as cb
+    from nsbc_rt.service.hardloop import HardLoop, open_configured_driver
+    from nsbc_rt.service.states import Command, State
+
+    plan = tmp_path / "plan.npz"
+    n_total = write_plan(plan, config, model, scale) + 3000 + samples_before
+    samples = SampleRing(tmp_path / "samples", n_total, create=True)
+    events = EventRing(tmp_path / "events", 256, create=True)
+    control = cb.ControlBlock(tmp_path / "control", create=True)
+    try:
+        with open_configured_driver(config) as driver:
+            loop = HardLoop(config, driver, samples, events, control, kernel=kernel)
+
+            def cycle() -> None:
+                if prewarm:
+                    loop.prewarm()
+                loop.cycle(0, 0)
+
+            def command(code: Command, argument: str = "") -> None:
+                control._write_text(cb._ARG, argument)
+                control.words[cb.C_CMD_CODE] = int(code)
+                control.words[cb.C_CMD_SEQ] += 1
+                cycle()
+                assert control.get(cb.C_ACK_OK) == 1, control._read_text(cb._REPLY)
+
+            for _ in range(samples_before):
+                cycle()
+            command(Command.LOAD, str(plan))
+            command(Command.ARM)
+            command(Command.START, json.dumps({"run_id": 1}))
+            while loop.state in (State.RUNNING, State.RAMP_DOWN):
+                cycle()
+            rows, _, dropped = samples.read(0)
+            assert dropped == 0
+            messages, _, _ = events.read(0)
+        return ({name: rows[:, i] for i, name in enumerate(SAMPLE_FIELDS)},
+                [json.loads(m) for m in messages])
+    finally:
+        control.close()
+        samples.close()
+        events.close()

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import gc
-import json
 import math
 import tracemalloc
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import run_hard_loop
 
 from drivers.base import (
     MEAS_SAMPLE,
@@ -31,7 +31,6 @@ from drivers.sim.faults import FaultInjector
 from nsbc_rt.config import (
     FaultInjection,
     PlantConfig,
-    ReferenceConfig,
     Storey,
     StoreySpring,
     SystemParams,
@@ -301,59 +300,12 @@ def test_base_driver_hook_is_a_no_op():
 # --------------------------------------------------------------------------- in the hard loop
 def _hard_loop_run(tmp_path: Path, faults: dict, scale: float = 1.0, model: str = "LM1",
                    samples_before: int = 50) -> tuple[dict, list[dict]]:
-    """Load, arm and start a short synthetic run in an in-process, unpaced HardLoop.
-
-    Returns the ring's rows by field name and the events.
-    """
-    from nsbc_rt.control.design import design_from_config
-    from nsbc_rt.records.prepare import prepare_reference
-    from nsbc_rt.records.synthetic import synthetic_record
-    from nsbc_rt.rt.controller import pack_design
-    from nsbc_rt.rt.ring import SAMPLE_FIELDS, EventRing, SampleRing
-    from nsbc_rt.service import control as cb
-    from nsbc_rt.service.hardloop import HardLoop, open_configured_driver
-    from nsbc_rt.service.states import Command, State
-
+    """A short synthetic run in an in-process HardLoop with these faults injected."""
     config = load_config(PAPER_CONFIG)
     config = dataclasses.replace(config, plant=dataclasses.replace(
         config.plant, faults=FaultInjection(**faults)))
-    reference = prepare_reference(synthetic_record(), FS, scale,
-                                  ReferenceConfig(window_s=(0.0, 4.0), pad_after_s=1.0))
-    plan = tmp_path / "plan.npz"
-    np.savez(plan, **pack_design(design_from_config(config, "nsbc", model)),
-             reference_accel=reference.accel_mps2, reference_vel=reference.vel_mps,
-             reference_disp=reference.disp_m)
-    n_total = reference.accel_mps2.size + 3000
-    samples = SampleRing(tmp_path / "samples", n_total, create=True)
-    events = EventRing(tmp_path / "events", 256, create=True)
-    control = cb.ControlBlock(tmp_path / "control", create=True)
-    try:
-        with open_configured_driver(config) as driver:
-            loop = HardLoop(config, driver, samples, events, control)
-
-            def command(code: Command, argument: str = "") -> None:
-                control._write_text(cb._ARG, argument)
-                control.words[cb.C_CMD_CODE] = int(code)
-                control.words[cb.C_CMD_SEQ] += 1
-                loop.cycle(0, 0)
-                assert control.get(cb.C_ACK_OK) == 1, control._read_text(cb._REPLY)
-
-            for _ in range(samples_before):
-                loop.cycle(0, 0)
-            command(Command.LOAD, str(plan))
-            command(Command.ARM)
-            command(Command.START, json.dumps({"run_id": 1}))
-            while loop.state in (State.RUNNING, State.RAMP_DOWN):
-                loop.cycle(0, 0)
-            rows, _, dropped = samples.read(0)
-            assert dropped == 0
-            messages, _, _ = events.read(0)
-        return ({name: rows[:, i] for i, name in enumerate(SAMPLE_FIELDS)},
-                [json.loads(m) for m in messages])
-    finally:
-        control.close()
-        samples.close()
-        events.close()
+    return run_hard_loop(tmp_path, config, model=model, scale=scale,
+                         samples_before=samples_before)
 
 
 def _fault_event(events: list[dict]) -> dict:

@@ -88,6 +88,7 @@ class SimPlantDriver(Driver):
         self.record_capacity = int(record_samples)
         self._record = np.zeros((self.record_capacity, _REC_REPORT + self.plant.report.size))
         self._recorded = 0
+        self._last_drive = 0.0
         self._report = self.plant.report
         #: the sensor faults, or None (then ``read`` returns the plant's own reading)
         self.faults: FaultInjector | None = None
@@ -134,8 +135,17 @@ class SimPlantDriver(Driver):
                 record[_REC_REPORT:_REC_REPORT + MEASUREMENT_SIZE] = self._measurement
             self._recorded = row + 1
         plant.advance(drive_m)
+        self._last_drive = drive_m
         if self.faults is not None:
             self.faults.apply(plant.measurement, plant.sample_index)
+
+    def prewarm(self) -> None:
+        """Run the plant's step on a scratch copy, holding the last drive.
+
+        Real-time: see :meth:`drivers.sim.plant.Plant.advance_shadow`; the plant,
+        its recording and its faults are untouched.
+        """
+        self.plant.advance_shadow(self._last_drive)
 
     def mark_run_start(self) -> None:
         """A run starts at the current sample: time the faults from here (if any).
@@ -163,6 +173,7 @@ class SimPlantDriver(Driver):
         if self.faults is not None:
             self.faults.reset(self.plant.measurement)
         self._recorded = 0
+        self._last_drive = 0.0
 
     def recording(self) -> dict[str, np.ndarray]:
         """The recorded samples 0..n-1 as arrays (copies).

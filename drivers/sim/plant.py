@@ -457,6 +457,7 @@ class Plant:
         self._report_slice = slice(out, out + report_size(self.n_storeys))
         self._noise_slice = slice(noise, noise + 2 * NOISE_ROWS)
         self._noise = self._buf[self._noise_slice]
+        self._shadow = np.empty_like(self._buf)  # scratch copy for advance_shadow()
         self.report = self._buf[self._report_slice]
         self.measurement = self.report[:MEASUREMENT_SIZE]
         self._python = kernel == "python"
@@ -504,6 +505,20 @@ class Plant:
         self._rng.standard_normal(out=self._noise)
         if self._python:
             self._list[self._noise_slice] = self._noise.tolist()
+
+    def advance_shadow(self, drive_m: float) -> None:
+        """Advance a scratch copy of the plant by one sample; the plant is untouched.
+
+        Runs the same kernel on the same data as :meth:`advance` would, so its
+        code and data are in the caches for the real call (see
+        :meth:`drivers.base.Driver.prewarm`).  Real-time: copies the state
+        into a preallocated scratch buffer, no allocation.
+        """
+        if self._python:
+            return  # the reference kernel is for tests, not for timing
+        shadow = self._shadow
+        np.copyto(shadow, self._buf)
+        advance_numba(shadow, self.sample_index, float(drive_m))
 
     def advance(self, drive_m: float) -> None:
         """Hold u[k] = ``drive_m`` [m] over [kT, (k+1)T) and advance to (k+1)T.

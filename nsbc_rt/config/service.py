@@ -13,7 +13,13 @@ from nsbc_rt.config.section import Section
 @dataclass(frozen=True)
 class RealtimeConfig:
     """Real-time switches of the hard loop (``[realtime]``); see
-    :class:`nsbc_rt.rt.loop.RtSettings`."""
+    :class:`nsbc_rt.rt.loop.RtSettings`.
+
+    ``prewarm_ns`` [ns]: the loop wakes this long before each deadline (at most
+    half a period) and runs the cycle's kernels on scratch copies of their
+    state, so that the real cycle after the deadline finds its code and data in
+    the caches; 0 turns it off (see docs/BENCHMARKS.md (c)).
+    """
 
     sched_fifo_priority: int = 80
     lock_memory: bool = True
@@ -21,6 +27,7 @@ class RealtimeConfig:
     timer_slack_ns: int = 1
     freeze_gc: bool = True
     spin_ns: int = 20_000
+    prewarm_ns: int = 80_000
 
     @property
     def settings(self):
@@ -76,6 +83,7 @@ def parse_realtime(rt: Section) -> RealtimeConfig:
         timer_slack_ns=rt.integer("timer_slack_ns", 1, minimum=0),
         freeze_gc=rt.boolean("freeze_gc", True),
         spin_ns=rt.integer("spin_ns", 20_000, minimum=0),
+        prewarm_ns=rt.integer("prewarm_ns", 80_000, minimum=0),
     )
     if realtime.sched_fifo_priority > 99:
         raise rt.error("sched_fifo_priority", "must be 0 (off) or 1-99")

@@ -161,6 +161,16 @@ class Pacer:
         while _clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, self._ts_ref, None) == 4:
             pass  # EINTR: a signal woke us early; sleep on to the same deadline
 
+    def sleep_before(self, lead_ns: int) -> None:
+        """Sleep until ``lead_ns`` before the current deadline (at once if that has passed).
+
+        Real-time: at most one ``clock_nanosleep``; used to wake early and
+        pre-warm the caches before :meth:`wait`.
+        """
+        target = self.deadline_ns - lead_ns
+        if time.monotonic_ns() < target:
+            self._sleep_until(target)
+
     def wait(self) -> int:
         """Sleep to the current deadline; return the wake-up latency [ns].
 

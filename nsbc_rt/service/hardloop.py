@@ -29,13 +29,12 @@ import numpy as np
 from drivers.base import MEAS_SAMPLE, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, Driver, open_driver
 from nsbc_rt.config import Config, load_config
 from nsbc_rt.errors import NsbcError
-from nsbc_rt.rt.controller import (
-    OUT_MODEL_ACCEL,
-    OUT_SIGMA,
-    OUT_U_E,
-    OUT_U_R,
-    OUT_U_SIGMA,
-    NsbcController,
+from nsbc_rt.rt.controller import NsbcController
+from nsbc_rt.rt.cycle import (
+    finish_sample,
+    finish_sample_reference,
+    running_step,
+    running_step_reference,
 )
 from nsbc_rt.rt.loop import Pacer, apply_rt_hygiene, release_rt_hygiene
 from nsbc_rt.rt.ramp import RampDown
@@ -45,6 +44,7 @@ from nsbc_rt.service import control as cb
 from nsbc_rt.service.states import Command, IllegalTransitionError, State, next_state
 
 _F = FIELD_INDEX
+_COMPUTE = FIELD_INDEX["compute_us"]
 
 
 class HardLoop:
@@ -58,10 +58,16 @@ class HardLoop:
         An open driver (the simulated plant by default).
     samples, events, control
         The shared rings and control block (attached; the daemon owns them).
+    kernel
+        ``"numba"`` (the compiled per-sample kernels of :mod:`nsbc_rt.rt.cycle`,
+        the default) or ``"python"`` (their plain-Python references).
     """
 
     def __init__(self, config: Config, driver: Driver, samples: SampleRing, events: EventRing,
-                 control: cb.ControlBlock):
+                 control: cb.ControlBlock, kernel: str = "numba"):
+        if kernel not in ("numba", "python"):
+            raise ValueError(f"kernel must be 'numba' or 'python', not {kernel!r}")
+        self.kernel = kernel
         self.config = config
         self.driver = driver
         self.samples = samples
@@ -70,7 +76,7 @@ class HardLoop:
         self.fs = config.sample_rate_hz
         self.period_ns = round(1e9 / self.fs)
         self.pacer = Pacer(self.period_ns, config.realtime.spin_ns)
-        self.supervisor = Supervisor(config.safety, self.fs)
+        self.supervisor = Supervisor(config.safety, self.fs, kernel=kernel)
         self.ramp = RampDown(config.safety, self.fs)
         self.state = State.IDLE
         self.row = np.zeros(N_FIELDS)
@@ -88,6 +94,21 @@ class HardLoop:
         self.stop_requested = False
         self.run_samples = 0
         self.shutdown = False
+        # what the two per-sample kernels work on (bound once; the controller's at LOAD)
+        self._running_step = running_step if kernel == "numba" else running_step_reference
+        self._finish_sample = finish_sample if kernel == "numba" else finish_sample_reference
+        self._ring_rows = samples.rows
+        self._ring_header = samples.header
+        self._words = control.words
+        self._step_arrays: tuple = ()
+        # scratch copies the pre-warm steps instead of the real state
+        self.prewarm_ns = min(max(0, config.realtime.prewarm_ns), self.period_ns // 2)
+        self._shadow_arrays: tuple = ()
+        self._shadow_row = np.zeros(N_FIELDS)
+        self._shadow_rows = np.zeros((2, N_FIELDS))
+        self._shadow_header = np.zeros_like(samples.header)
+        self._shadow_words = np.zeros_like(control.words)
+        self._shadow_supervisor = np.zeros_like(self.supervisor.state)
 
     def warm_up(self) -> None:
         """Compile or load every numba kernel before the first paced cycle."""
@@ -95,12 +116,25 @@ class HardLoop:
 
         first_model = next(iter(self.config.models), None)
         if first_model is not None:
-            scratch = NsbcController(design_from_config(self.config, "nsbc", first_model))
+            scratch = NsbcController(design_from_config(self.config, "nsbc", first_model),
+                                     kernel=self.kernel)
             scratch.step(0.0, 0.0, 0.0, 0.0)
+            arrays = self._arrays_of(scratch)
+            self._running_step(*arrays, np.zeros((3, 1)), 0, 0.0, 0.0, True, 0,
+                               np.zeros_like(self.row))
+        self._finish_sample(np.zeros((2, self.row.shape[0])), np.zeros_like(self._ring_header),
+                            np.zeros_like(self.row), np.zeros_like(self._words), self.fs,
+                            0, 0.0, 0.0, 0.0, 0, 0, 0, 0)
         self.supervisor.check(0.0, 0.0, 0.0, 0.0, 0.0, True, 0)
         self.supervisor.reset()
         self.ramp.start(0.0, 0.0)
         self.ramp.step()
+
+    def _arrays_of(self, controller: NsbcController) -> tuple:
+        """The arrays :func:`~nsbc_rt.rt.cycle.running_step` updates, in its order."""
+        return (controller.sos, controller.zi, controller.sections, controller.gains,
+                controller.drive_history, controller.history_pos, controller.out,
+                self.supervisor.state, self.supervisor.limits_array)
 
     # ------------------------------------------------------------------ events (not per sample)
     def emit(self, kind: str, **fields) -> None:
@@ -138,8 +172,13 @@ class HardLoop:
                                                         "delay_samples")}
                 reference = np.vstack([plan["reference_accel"], plan["reference_vel"],
                                        plan["reference_disp"]]).astype(np.float64)
-            controller = NsbcController.from_packed(packed)
+            controller = NsbcController.from_packed(packed, kernel=self.kernel)
             self.controller, self.reference = controller, np.ascontiguousarray(reference)
+            self._step_arrays = self._arrays_of(controller)
+            self._shadow_arrays = (controller.sos, controller.zi.copy(), controller.sections,
+                                   controller.gains, controller.drive_history.copy(),
+                                   controller.history_pos.copy(), controller.out.copy(),
+                                   self._shadow_supervisor, self.supervisor.limits_array)
             self.n_reference = reference.shape[1]
             self.control.words[cb.C_TOTAL] = self.n_reference
             self._set_state(target, plan=argument, samples=self.n_reference)
@@ -210,6 +249,28 @@ class HardLoop:
         self._set_state(final)
 
     # ------------------------------------------------------------------ the cycle
+    def prewarm(self) -> None:
+        """Run this cycle's kernels on scratch copies shortly before the deadline.
+
+        Real-time: no allocation, no I/O; nothing observable changes (the
+        driver's :meth:`~drivers.base.Driver.prewarm`, then the controller and
+        supervisor stepped on copies of their states, then a row pushed into a
+        scratch ring).  The cycle after the deadline then starts with warm
+        caches; docs/BENCHMARKS.md (c) measures what that is worth.
+        """
+        self.driver.prewarm()
+        measurement = self.driver.read()
+        if self.state == State.RUNNING:
+            real, shadow = self._step_arrays, self._shadow_arrays
+            for i in (1, 4, 5, 6):  # zi, drive history, its position, out
+                np.copyto(shadow[i], real[i])
+            np.copyto(self._shadow_supervisor, self.supervisor.state)
+            self._running_step(*shadow, self.reference, self.k, measurement[MEAS_TABLE_ACCEL],
+                               measurement[MEAS_TABLE_DISP], True, 0, self._shadow_row)
+        self._finish_sample(self._shadow_rows, self._shadow_header, self._shadow_row,
+                            self._shadow_words, self.fs, int(self.state), 0.0, 0.0, 0.0, 0, 0,
+                            0, 0)
+
     def cycle(self, latency_ns: int, start_ns: int) -> None:
         """One sample: read, (command), step, supervise, write, push.
 
@@ -231,22 +292,9 @@ class HardLoop:
         drive = 0.0
         if state == State.RUNNING:
             k = self.k
-            ref = self.reference
-            controller = self.controller
-            drive = controller.step(ref[0, k], ref[1, k], ref[2, k], table_accel)
-            out = controller.out
-            flags = self.supervisor.check(table_accel, table_disp, drive, out[OUT_SIGMA],
-                                          ref[0, k], new_reading,
-                                          self.pacer.consecutive_overruns)
-            row[_F["reference_accel"]] = ref[0, k]
-            row[_F["reference_vel"]] = ref[1, k]
-            row[_F["reference_disp"]] = ref[2, k]
-            row[_F["model_accel"]] = out[OUT_MODEL_ACCEL]
-            row[_F["sigma"]] = out[OUT_SIGMA]
-            row[_F["u_r"]] = out[OUT_U_R]
-            row[_F["u_sigma"]] = out[OUT_U_SIGMA]
-            row[_F["u_e"]] = out[OUT_U_E]
-            row[_F["fault_flags"]] = flags
+            drive, flags = self._running_step(*self._step_arrays, self.reference, k,
+                                              table_accel, table_disp, new_reading,
+                                              self.pacer.consecutive_overruns, row)
             self.k = k + 1
             if flags:
                 self._begin_ramp(flags, reason="fault")
@@ -270,29 +318,22 @@ class HardLoop:
         self.driver.write(drive)
         self.prev_drive = self.last_drive
         self.last_drive = drive
-        count = self.samples.write_count
-        row[_F["sample"]] = count
-        row[_F["time_s"]] = count / self.fs
-        row[_F["state"]] = state  # the state this sample was computed in
-        row[_F["table_accel"]] = table_accel
-        row[_F["table_disp"]] = table_disp
-        row[_F["drive"]] = drive
-        row[_F["wake_latency_us"]] = latency_ns * 1e-3
-        row[_F["overruns"]] = self.pacer.overruns
-        self.samples.push(row)
-        words = self.control.words
-        words[cb.C_SAMPLE] = self.k
-        words[cb.C_HEARTBEAT] += 1
-        words[cb.C_OVERRUNS] = self.pacer.overruns
-        words[cb.C_MISSED] = self.pacer.missed
-        row[_F["compute_us"]] = (time.monotonic_ns() - start_ns) * 1e-3
+        pacer = self.pacer
+        self._finish_sample(self._ring_rows, self._ring_header, row, self._words, self.fs,
+                            int(state), table_accel, table_disp, drive, latency_ns,
+                            pacer.overruns, pacer.missed, self.k)
+        row[_COMPUTE] = (time.monotonic_ns() - start_ns) * 1e-3
 
     def run(self, stop_after: float | None = None) -> None:
         """Cycle until SHUTDOWN (and any ramp) is done."""
         paced = not self.driver.hardware_paced
         self.pacer.start()
         deadline = None if stop_after is None else time.monotonic() + stop_after
+        prewarm = self.prewarm_ns if paced else 0
         while True:
+            if prewarm:
+                self.pacer.sleep_before(prewarm)
+                self.prewarm()
             latency = self.pacer.wait() if paced else 0
             self.cycle(latency, time.monotonic_ns())
             if self.pacer.finish_cycle() and self.pacer.consecutive_overruns >= 1:
