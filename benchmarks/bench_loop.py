@@ -255,8 +255,9 @@ def toml_variant(text: str, changes: dict[tuple[str, str], object]) -> str:
 
 
 def write_config(workdir: Path, rate_hz: float, priority: int, duration_s: float,
-                 tag: str) -> Path:
-    """The paper config at ``rate_hz`` for one benchmark run (own rig, port, run dir)."""
+                 tag: str, prewarm_ns: int | None = None) -> Path:
+    """The paper config at ``rate_hz`` for one benchmark run (own rig, port, run dir);
+    ``prewarm_ns`` overrides ``[realtime] prewarm_ns`` (None: the config's)."""
     base = tomllib.loads(CONFIG.read_text())
     overruns = int(base["safety"]["max_consecutive_overruns"] * rate_hz
                    / base["loop"]["sample_rate_hz"])  # the same time span at every rate
@@ -269,6 +270,7 @@ def write_config(workdir: Path, rate_hz: float, priority: int, duration_s: float
         ("daemon", "ring_seconds"): float(duration_s + 30.0),
         ("realtime", "sched_fifo_priority"): int(priority),
         ("safety", "max_consecutive_overruns"): overruns,
+        **({} if prewarm_ns is None else {("realtime", "prewarm_ns"): int(prewarm_ns)}),
     })
     path = workdir / f"bench-{tag}.toml"
     path.write_text(text)
@@ -610,7 +612,7 @@ def summarize(results: dict) -> str:
         lines.append(f"in-process HardLoop.cycle at {c['sample_rate_hz']:.0f} Hz ({c['samples']} "
                      "samples each): " + ", ".join(
                          f"{mode} p50 {c[mode]['p50_us']:.1f} / p99 {c[mode]['p99_us']:.1f} us"
-                         for mode in ("hot", "paced", "busy_wait")))
+                         for mode in ("hot", "paced", "paced_prewarm", "busy_wait")))
     lines.append("")
     for name, phase in results["phases"].items():
         lines.append(f"phase {name}: {json.dumps(phase)}")
@@ -636,6 +638,8 @@ def main() -> int:
     parser.add_argument("--record", help="record to play (default: shared Kobe, or synthetic)")
     parser.add_argument("--scale", type=float, default=0.8)
     parser.add_argument("--no-cyclictest", action="store_true")
+    parser.add_argument("--prewarm-ns", type=int, default=None,
+                        help="override [realtime] prewarm_ns of the loop runs (0: off)")
     parser.add_argument("--no-consumers", action="store_true",
                         help="skip the 5 kHz run with the telemetry and logger processes")
     parser.add_argument("--consumers-rate", type=float, default=5000.0)
@@ -678,7 +682,7 @@ def main() -> int:
                         print(f"hard loop at {rate} Hz for {args.duration} s ...",
                               file=sys.stderr)
                         config = write_config(workdir, rate, args.priority, args.duration,
-                                              f"{rate}-r{index + 1}")
+                                              f"{rate}-r{index + 1}", args.prewarm_ns)
                         with Phase() as phase:
                             entry["loop"] = run_loop(config, record, args.scale, args.duration,
                                                      False)
@@ -692,14 +696,14 @@ def main() -> int:
             rate = args.consumers_rate
             print(f"hard loop + telemetry + logger at {rate:.0f} Hz for {args.duration} s ...",
                   file=sys.stderr)
-            config = write_config(workdir, rate, args.priority, args.duration, "consumers")
+            config = write_config(workdir, rate, args.priority, args.duration, "consumers", args.prewarm_ns)
             with Phase() as phase:
                 results["consumers"] = run_loop(config, record, args.scale, args.duration, True)
             results["phases"]["consumers"] = phase.summary()
         if args.cycle_samples > 0:
             rate = rates[0]
             print(f"in-process cycle cost at {rate} Hz ...", file=sys.stderr)
-            config = write_config(workdir, rate, args.priority, args.duration, "cycle")
+            config = write_config(workdir, rate, args.priority, args.duration, "cycle", args.prewarm_ns)
             with Phase() as phase:
                 results["cycle_cost"] = cycle_cost_in_process(config, record, args.scale,
                                                               args.cycle_samples)

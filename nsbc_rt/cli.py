@@ -264,14 +264,16 @@ def cmd_run(args: argparse.Namespace) -> int:
               "state": status["state"], "faults": status["faults"],
               "run_id": loaded["run_id"], "dropped": summary["dropped"],
               "controller": loaded["controller"], "model": loaded["model"],
-              "scale": loaded["scale"], "overruns": status["overruns"]}
+              "scale": loaded["scale"], "overruns": status["overruns"],
+              "completed": summary["reference_completed"]}
     if args.json:
         print(json.dumps(result))
     else:
         print(f"run {result['run_id']}: S_t = {result['S_t']:.2f} %, S_f = {result['S_f']:.2f} "
               f"%, {result['samples']} samples, state {result['state']}, log "
-              f"{', '.join(result['log'])}")
-    return 0 if status["state"] == "IDLE" else 1
+              f"{', '.join(result['log'])}"
+              + ("" if result["completed"] else " (stopped before the end of the record)"))
+    return 0 if status["state"] == "IDLE" and result["completed"] else 1
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:

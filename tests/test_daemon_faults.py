@@ -190,10 +190,11 @@ def check_faulted_run(run: dict, config: Config, flag: str) -> dict:
     state = run["state"]
     assert np.all(state[:trip + 1] == State.RUNNING)
     assert np.all(state[trip + 1:] == State.RAMP_DOWN)
-    # (the FAULT state event follows run_end, after which the log is closed: the
-    # callers check the state itself from the CLI; a run_end with faults ends in FAULT)
-    ramp = [e for e in run["events"] if e["type"] == "state"][-1]
-    assert ramp["state"] == "RAMP_DOWN" and ramp["reason"] == "fault"
+    # the log ends with the ramp-down and the final FAULT state, then run_end
+    states = [e for e in run["events"] if e["type"] == "state"]
+    assert states[-2]["state"] == "RAMP_DOWN" and states[-2]["reason"] == "fault"
+    assert states[-1]["state"] == "FAULT" and states[-1]["previous"] == "RAMP_DOWN"
+    assert run["run_end"]["final_state"] == "FAULT"
     # the drive: never a non-finite value; from rest, back to exactly 0
     drive = run["drive"]
     assert np.all(np.isfinite(drive))
@@ -455,3 +456,53 @@ def test_killing_logger_and_telemetry_mid_run_leaves_the_loop_alone(tmp_path):
     for killed_at in kills:
         assert overruns_in(logged, killed_at) <= 2 * max(background) + 20, (
             killed_at, overruns_in(logged, killed_at), sorted(background))
+
+
+# --------------------------------------------------------------------------- SIGTERM mid-run
+@pytest.mark.slow
+def test_sigterm_mid_run_ramps_down_flushes_the_log_and_exits_cleanly(tmp_path):
+    """``systemctl stop`` during a run: the table comes home, the log is complete."""
+    from nsbc_rt.service import control as cb
+
+    with running_daemon(tmp_path) as daemon:
+        control = cb.ControlBlock(next(tmp_path.glob("nsbc-*-control")))  # read-only use
+        run = subprocess.Popen([*cli(), "run", "--json", "--quiet", "--scale", "0.8",
+                                "--config", str(daemon.config_path)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            _wait_for(lambda: control.get(cb.C_STATE) == State.RUNNING
+                      and control.get(cb.C_SAMPLE) >= 3000, 60, "the run did not start")
+            terminated_at = control.get(cb.C_SAMPLE)
+            daemon.proc.send_signal(signal.SIGTERM)
+            daemon.proc.wait(timeout=60)
+        finally:
+            control.close()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                run.communicate(timeout=60)
+            if run.poll() is None:
+                run.kill()
+                run.communicate()
+        # the client learns that the daemon went away: an error, not a hang
+        assert run.returncode != 0
+    # running_daemon has checked: exit status 0, every child gone, shared memory removed
+    logs = sorted((tmp_path / "runs").rglob("run_*.mcap"))
+    assert logs, list(tmp_path.rglob("*"))
+    logged = read_run(logs[0])
+    assert logged["complete"] and logged["dropped"] == 0
+    np.testing.assert_array_equal(logged["sample"], np.arange(logged["sample"].size))
+    assert logged["sample"].size == logged["run_end"]["samples"]
+    assert not logged["run_end"]["completed"] and logged["run_end"]["faults"] == []
+    # RUNNING until the SIGTERM arrived, then a ramp-down to exactly 0, then IDLE
+    running = np.count_nonzero(logged["state"] == State.RUNNING)
+    assert terminated_at <= running < terminated_at + 1000
+    states = [e for e in logged["events"] if e["type"] == "state"]
+    assert [e["state"] for e in states[-2:]] == ["RAMP_DOWN", "IDLE"], states
+    assert states[-2]["reason"] == "shutdown"
+    drive = logged["drive"]
+    assert drive[-1] == 0.0 and np.all(np.isfinite(drive))
+    ramp = drive[running - 2:]
+    fs = daemon.config.sample_rate_hz
+    safety = daemon.config.safety
+    # the ramp's own bounds (nsbc_rt.rt.ramp), plus round-off
+    assert np.max(np.abs(np.diff(ramp[1:]))) * fs <= safety.ramp_velocity_mps + TINY
+    assert np.max(np.abs(np.diff(ramp[1:], 2))) * fs**2 <= safety.ramp_accel_mps2 + 1e-6

@@ -241,12 +241,13 @@ class HardLoop:
 
     def _end_run(self) -> None:
         final = State.FAULT if self.fault_flags else State.IDLE
+        self._set_state(final)  # before run_end, so the run's log holds its final state
         # this cycle's row (the ramp's last, at zero) is the run's last one
         self.emit("run_end", samples=int(self.samples.write_count) + 1,
                   reference_samples=self.n_reference, completed=self.k >= self.n_reference,
-                  faults=describe_flags(self.fault_flags), overruns=self.pacer.overruns,
-                  missed_deadlines=self.pacer.missed, **self.run_info)
-        self._set_state(final)
+                  faults=describe_flags(self.fault_flags), final_state=final.name,
+                  overruns=self.pacer.overruns, missed_deadlines=self.pacer.missed,
+                  **self.run_info)
 
     # ------------------------------------------------------------------ the cycle
     def prewarm(self) -> None:

@@ -101,6 +101,8 @@ def report_run(paths: list[Path], plots_dir: str | Path | None = None) -> dict:
         "running_samples": int(np.count_nonzero(running)),
         "dropped": int(run["dropped"]),
         "complete": bool(run["complete"]),
+        # the whole reference was played (False after a stop, abort, fault or shutdown)
+        "reference_completed": bool((run["run_end"] or {}).get("completed", False)),
         "sample_rate_hz": fs,
         "controller": manifest.get("controller"),
         "model": (manifest.get("model") or {}).get("name"),
