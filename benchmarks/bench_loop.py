@@ -696,14 +696,16 @@ def main() -> int:
             rate = args.consumers_rate
             print(f"hard loop + telemetry + logger at {rate:.0f} Hz for {args.duration} s ...",
                   file=sys.stderr)
-            config = write_config(workdir, rate, args.priority, args.duration, "consumers", args.prewarm_ns)
+            config = write_config(workdir, rate, args.priority, args.duration, "consumers",
+                                  args.prewarm_ns)
             with Phase() as phase:
                 results["consumers"] = run_loop(config, record, args.scale, args.duration, True)
             results["phases"]["consumers"] = phase.summary()
         if args.cycle_samples > 0:
             rate = rates[0]
             print(f"in-process cycle cost at {rate} Hz ...", file=sys.stderr)
-            config = write_config(workdir, rate, args.priority, args.duration, "cycle", args.prewarm_ns)
+            config = write_config(workdir, rate, args.priority, args.duration, "cycle",
+                                  args.prewarm_ns)
             with Phase() as phase:
                 results["cycle_cost"] = cycle_cost_in_process(config, record, args.scale,
                                                               args.cycle_samples)
