@@ -319,6 +319,18 @@ class RationalFit:
     iterations: int
     converged: bool
 
+    def response(self, freq_hz: np.ndarray, sample_rate_hz: float) -> np.ndarray:
+        """The fitted model as the loop samples it, at ``freq_hz`` [Hz].
+
+        Exact (:func:`sampled_frf`) for a strictly proper fit, else with the
+        hold and delay of :func:`hold_and_delay`.
+        """
+        if len(self.num) < len(self.den):
+            return sampled_frf(self.num, self.den, self.delay_s, sample_rate_hz, freq_hz)
+        s = 2j * np.pi * np.asarray(freq_hz, dtype=float)
+        return np.polyval(self.num, s) / np.polyval(self.den, s) * hold_and_delay(
+            freq_hz, self.delay_s, sample_rate_hz)
+
 
 def sanathanan_koerner(freq_hz: np.ndarray, response: np.ndarray, weights: np.ndarray,
                        num_order: int, den_order: int, *, max_iterations: int = 50,
@@ -397,11 +409,7 @@ def fit_rational(frf: Frf, num_order: int = 2, den_order: int = 4, *, delay_s: f
     num, den, iterations, converged = sanathanan_koerner(
         data.freq_hz, continuous, weights, num_order, den_order,
         max_iterations=max_iterations)
-    if num_order < den_order:
-        model = sampled_frf(num, den, delay_s, data.sample_rate_hz, data.freq_hz)
-    else:
-        model = np.polyval(num, 2j * np.pi * data.freq_hz) / np.polyval(
-            den, 2j * np.pi * data.freq_hz) * hold_and_delay(data.freq_hz, delay_s,
-                                                            data.sample_rate_hz)
-    fit_error, weighted = fit_errors(data, model)
-    return RationalFit(num, den, float(delay_s), fit_error, weighted, iterations, converged)
+    fit = RationalFit(num, den, float(delay_s), float("nan"), float("nan"), iterations,
+                      converged)
+    fit_error, weighted = fit_errors(data, fit.response(data.freq_hz, data.sample_rate_hz))
+    return replace(fit, fit_error=fit_error, weighted_residual=weighted)

@@ -112,9 +112,7 @@ class IdentifyResult:
         f = self.frf.freq_hz
         return {
             f"rational {self.options.num_order}/{self.options.den_order} (SK)":
-                sampled_frf(self.rational.num, self.rational.den, self.rational.delay_s, fs, f)
-                if self.options.num_order < self.options.den_order else
-                np.full(f.size, np.nan),
+                self.rational.response(f, fs),
             "physical (eq 20-21)": sampled_frf(self.physical.num, self.physical.den,
                                                self.physical.system.delay_s, fs, f),
         }
