@@ -327,7 +327,9 @@ def test_hard_loop_catches_sensor_faults_at_the_planned_run_sample(tmp_path, fau
     assert flag in event["faults"] and event["trip_sample"] == trip_sample, event
     assert rows["fault_flags"][trip_sample] != 0
     assert np.count_nonzero(rows["fault_flags"][:trip_sample]) == 0
-    assert events[-1]["type"] == "state" and events[-1]["state"] == "FAULT"
+    # the final state change comes before run_end, so a run's log holds it
+    assert events[-2]["type"] == "state" and events[-2]["state"] == "FAULT"
+    assert events[-1]["type"] == "run_end" and events[-1]["final_state"] == "FAULT"
     assert rows["drive"][-1] == 0.0 and np.all(np.isfinite(rows["drive"]))
 
 
