@@ -163,3 +163,15 @@ def test_the_plant_node_refuses_a_bus_it_cannot_open(tmp_path):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode != 0 and "Traceback" not in result.stderr
     assert "interface 'nsbc_ipc', channel" in result.stderr and "no-broker" in result.stderr
+
+
+def test_the_plant_node_refuses_a_dbc_that_does_not_match(tmp_path):
+    dbc = tmp_path / "old.dbc"
+    dbc.write_text(DEFAULT_DBC.read_text().replace("SG_ Accel2 ", "SG_ AccelB "))
+    config = tmp_path / "hil.toml"
+    config.write_text((REPO / "configs" / "hil-can.toml").read_text().replace(
+        'dbc = ""', f'dbc = "{dbc}"'))
+    result = subprocess.run([*cli(), "plant", "--config", str(config), "--duration", "1"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "missing SENSOR_ACCEL.Accel2" in result.stderr

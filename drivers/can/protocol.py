@@ -5,8 +5,8 @@ The frames and signals are defined only in ``nsbc_table.dbc`` (read with cantool
 lacks an expected message or signal, naming every missing one, and builds one
 :class:`FramePacker` per message: a :class:`struct.Struct` laid out from the DBC's
 signal positions, with the DBC's scale, offset and raw range.  The per-sample code
-packs and unpacks through these (cantools' own ``encode``/``decode`` cost about
-20-40 us per frame, see docs/BENCHMARKS.md); the tests check that both give the
+packs and unpacks through these (cantools' own ``encode``/``decode`` cost 42-58 us
+per sample against 13-15 us, see docs/BENCHMARKS.md (d)); the tests check that both give the
 same bytes.
 
 Every frame ends with a ``Crc`` byte: CRC-8/SAE-J1850 (polynomial 0x1D, initial
