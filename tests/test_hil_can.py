@@ -255,6 +255,7 @@ def test_hil_silent_bus_ramps_down_within_the_configured_samples(rig, kobe):
     finally:
         gateway = rig.stop_plant()
         rig.start_plant()
+        rig.cli("clear")  # the run ends in FAULT (or an earlier test left one)
     run = read_run(summary["log"])
     assert summary["state"] == "FAULT" and summary["faults"] == ["SENSOR_TIMEOUT"], summary
     faults = [e for e in run["events"] if e["type"] == "fault"]
@@ -267,14 +268,14 @@ def test_hil_silent_bus_ramps_down_within_the_configured_samples(rig, kobe):
     print(f"\nsilent bus: silence from sample {silent_from}, fault at {trip} "
           f"({trip - silent_from} samples; limit {limit}); gateway silent "
           f"{gateway['silent_ticks']} ticks; driver {run['run_end']['driver']}")
-    assert 3000 < silent_from < trip
+    # 4 s of table time after the run start; the log has a row more for every read that
+    # found no reading (this VM's stalls), so the row index can only be later
+    assert 3995 <= silent_from <= 4300 and silent_from < trip
     assert trip - silent_from <= limit + 1
     assert run["run_end"]["driver"]["bridged"] >= config.driver.can.bridge_samples
     assert gateway["silent_ticks"] > 0
     # ramped down: the drive ends at zero, the run ended
     assert run["complete"] and run["drive"][-1] == 0.0
-    cleared = rig.cli("clear", "--json")
-    assert cleared.returncode == 0, cleared.stderr
 
 
 def test_hil_daemon_killed_the_gateway_watchdog_takes_the_table_to_zero(rig, kobe):
@@ -282,6 +283,8 @@ def test_hil_daemon_killed_the_gateway_watchdog_takes_the_table_to_zero(rig, kob
 
     path, _ = kobe
     can_config = rig.config.driver.can
+    if json.loads(rig.cli("status", "--json").stdout)["state"] == "FAULT":
+        rig.cli("clear")
     with can.Bus(interface=rig.interface, channel=rig.channel) as listener:
         player = subprocess.Popen([*cli(), "run", str(path), "--scale", "0.8", "--json",
                                    "--quiet", "--config", str(rig.config_path)],

@@ -67,7 +67,8 @@ class GatewayFaults:
     """Transport faults the gateway injects on what it sends (all off by default).
 
     Times count from the run start (``time_base = "run"``: the first non-zero drive
-    frame) or from the node's start (``"node"``) [s].
+    frame) or from the node's start (``"node"``), in the plant's time (samples / fs)
+    [s].
 
     Attributes
     ----------
@@ -179,7 +180,7 @@ class Gateway:
         self._alive = 0
         self._last_valid_ns = time.monotonic_ns()
         self.started_ns = self._last_valid_ns
-        self.run_started_ns: int | None = None
+        self.run_started_sample: int | None = None
         self.sample = 0
         self._late = False
         self._send_sample()
@@ -258,8 +259,8 @@ class Gateway:
         self.command_m = raw * self._drive_scale
         if behind == 0:
             self._answered = True
-        if self.run_started_ns is None and raw != 0:
-            self.run_started_ns = now
+        if self.run_started_sample is None and raw != 0:
+            self.run_started_sample = self.sample
         if self.latched and -UNLATCH_DRIVE_M < self.command_m < UNLATCH_DRIVE_M:
             self.latched = False  # the controller is back and commands zero
 
@@ -288,13 +289,17 @@ class Gateway:
         if self.latched:  # repeat the fault while latched
             self._send(self._fault_msg)
 
-    def _fault_time(self, now: int) -> float:
-        """Seconds since the fault time base (inf before the run started)."""
+    def _fault_time(self, now: int) -> float:  # noqa: ARG002 - same signature as _silent
+        """Plant time since the fault time base [s] (-inf before the run started).
+
+        Counted in samples, not wall time: the table's time is what the faults
+        are scheduled in, however the host stalls the process.
+        """
         if self.faults.time_base == "node":
-            return (now - self.started_ns) * 1e-9
-        if self.run_started_ns is None:
+            return self.sample / self.fs
+        if self.run_started_sample is None:
             return -math.inf
-        return (now - self.run_started_ns) * 1e-9
+        return (self.sample - self.run_started_sample) / self.fs
 
     def _silent(self, now: int) -> bool:
         f = self.faults
