@@ -229,6 +229,18 @@ def test_short_gaps_are_bridged_long_ones_stop_the_counter(rig):
     assert stats["bridged"] == 2 and stats["no_reading"] == 3
 
 
+def test_a_restarted_gateway_is_resynchronised(rig):
+    gateway, driver = rig
+    gateway.sample(40000, 1.0, 1.0, 0.0)
+    driver.read()
+    gateway.sample(40001, 1.0, 1.0, 0.0, parts="a")  # half a sample, then it stops
+    for _ in range(4):  # bridged twice, then no reading
+        driver.read()
+    gateway.sample(0, 3.0, 3.0, 0.0)  # it starts again from sample 0
+    m = driver.read()
+    assert m[MEAS_TABLE_ACCEL] == pytest.approx(3.0) and m[MEAS_STATUS] == 0
+
+
 def test_extrapolating_bridge(rig):
     gateway, driver = rig
     driver.config = CanConfig(interface="virtual", channel="x", bridge="extrapolate",

@@ -350,6 +350,7 @@ class CanDriver(Driver):
             self._bridge()
         else:
             self._lost = True
+            self._pend_valid = False  # whatever comes next resynchronises (a restarted gateway)
             self.counters[C_NO_READING] += 1
         return m
 
