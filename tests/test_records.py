@@ -110,11 +110,14 @@ def test_read_record_dispatch(tmp_path: Path, record_path) -> None:
     assert read_record(lower).npts == 7500
     other = tmp_path / "kobe.xyz"
     other.write_bytes(kobe.read_bytes())
-    with pytest.raises(RecordError, match="suffix '.xyz'"):
-        read_record(other)
+    assert read_record(other).npts == 7500  # recognised by content, whatever the suffix
     assert read_record(other, format="peer-at2").npts == 7500
-    with pytest.raises(RecordError, match="unknown record format 'knet'"):
-        read_record(kobe, format="knet")
+    unknown = tmp_path / "notes.xyz"
+    unknown.write_text("a letter\nnot a record\n")
+    with pytest.raises(RecordError, match="suffix '.xyz'"):
+        read_record(unknown)
+    with pytest.raises(RecordError, match="unknown record format 'seed'"):
+        read_record(kobe, format="seed")
     with pytest.raises(RecordError, match="cannot read record") as info:
         read_record(tmp_path / "missing.AT2")
     assert isinstance(info.value.__cause__, OSError)

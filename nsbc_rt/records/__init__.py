@@ -3,18 +3,22 @@
 Everything here is design time (it runs before the real-time loop starts).
 
 * :class:`Record` is a record as read: acceleration [m/s^2] at its own step.
-* :func:`read_record` reads a file through a small format registry
-  (:func:`register_format`, :func:`record_formats`); the only format so far is
-  ``"peer-at2"`` (:mod:`nsbc_rt.records.peer`).
+* :func:`read_record` reads one channel of a file (:func:`read_channels` all of
+  them) through a small format registry (:func:`register_format`,
+  :func:`record_formats`): PEER AT2 (:mod:`~nsbc_rt.records.peer`), K-NET/KiK-net
+  (:mod:`~nsbc_rt.records.knet`), JMA CSV (:mod:`~nsbc_rt.records.jma`), CSMIP V2
+  (:mod:`~nsbc_rt.records.csmip`), COSMOS V2 (:mod:`~nsbc_rt.records.cosmos`) and
+  plain text (:mod:`~nsbc_rt.records.text`); the format is recognised from the
+  content (:mod:`~nsbc_rt.records.detect`), else from the suffix.
 * :func:`~nsbc_rt.records.prepare.prepare_reference` turns a record into the
   :class:`~nsbc_rt.records.prepare.PreparedReference` that drives the loop
   (window, taper, padding, resampling, scaling, baseline correction).
 * :func:`~nsbc_rt.records.synthetic.synthetic_record` makes a SYNTHETIC record
   (not a real earthquake) so that the project runs without the shared records.
 
-Format readers are imported only when first used, so adding a format is one
+Format parsers are imported only when first used, so adding a format is one
 :class:`RecordFormat` entry in ``_BUILTIN_FORMATS`` (or one
-:func:`register_format` call) plus its module.
+:func:`register_format` call) plus its module (and a signature in ``detect``).
 """
 
 from __future__ import annotations
@@ -117,30 +121,42 @@ class RecordFormat:
     ----------
     name
         Name given as ``format=`` to :func:`read_record`, e.g. ``"peer-at2"``.
-    module, reader
-        Where the reader lives (imported on first use): a callable
-        ``reader(path) -> Record`` that raises only :class:`RecordError`.
+    module, parser
+        Where the parser lives (imported on first use): a callable
+        ``parser(data: bytes, source: str, *, units=None, dt_s=None) -> list[Record]``
+        (one record per channel) that raises only :class:`RecordError`.
     suffixes
-        Lower-case file suffixes that select this format when ``format`` is not
-        given, e.g. ``(".at2",)``.
+        Lower-case file suffixes that select this format when neither
+        ``format`` is given nor the content is recognised, e.g. ``(".at2",)``.
     description
         One line for messages and ``--help`` texts.
     """
 
     name: str
     module: str
-    reader: str
+    parser: str
     suffixes: tuple[str, ...] = ()
     description: str = ""
 
-    def load(self) -> Callable[[str | Path], Record]:
-        """Import and return the reader function."""
-        return getattr(importlib.import_module(self.module), self.reader)
+    def load(self) -> Callable[..., list[Record]]:
+        """Import and return the parser function."""
+        return getattr(importlib.import_module(self.module), self.parser)
 
 
 _BUILTIN_FORMATS = (
-    RecordFormat("peer-at2", "nsbc_rt.records.peer", "read_at2", (".at2",),
+    RecordFormat("peer-at2", "nsbc_rt.records.peer", "parse_at2_channels", (".at2",),
                  "PEER NGA .AT2 acceleration in g (NGA-West1/West2 and AT2-like headers)"),
+    RecordFormat("knet", "nsbc_rt.records.knet", "parse_knet",
+                 (".ns", ".ew", ".ud", ".ns1", ".ew1", ".ud1", ".ns2", ".ew2", ".ud2"),
+                 "NIED K-NET/KiK-net ASCII (counts x scale factor, gal)"),
+    RecordFormat("jma-csv", "nsbc_rt.records.jma", "parse_jma", (".csv",),
+                 "JMA strong-motion CSV (Shift_JIS header, NS,EW,UD columns, gal)"),
+    RecordFormat("csmip-v2", "nsbc_rt.records.csmip", "parse_csmip", (".v2",),
+                 "CSMIP/CESMD Volume 2 (several channels, fixed-width 8F10.5)"),
+    RecordFormat("cosmos-v2", "nsbc_rt.records.cosmos", "parse_cosmos", (".v2c",),
+                 "COSMOS V2 (v01.20 text, integer and real headers)"),
+    RecordFormat("text", "nsbc_rt.records.text", "parse_text", (".txt", ".dat", ".acc"),
+                 "plain text: one column (needs dt) or time + acceleration (needs units)"),
 )
 
 _FORMATS: dict[str, RecordFormat] = {fmt.name: fmt for fmt in _BUILTIN_FORMATS}
@@ -156,33 +172,89 @@ def record_formats() -> tuple[str, ...]:
     return tuple(_FORMATS)
 
 
-def _format_for(path: Path, format: str | None) -> RecordFormat:
-    known = ", ".join(_FORMATS)
+def get_format(name: str, source: str | None = None) -> RecordFormat:
+    """The registry entry called ``name``; RecordError naming the known ones otherwise."""
+    try:
+        return _FORMATS[name]
+    except KeyError:
+        raise RecordError(f"unknown record format {name!r} (known: {', '.join(_FORMATS)})",
+                          file=source) from None
+
+
+def _format_for(path: Path, data: bytes, format: str | None) -> RecordFormat:
     if format is not None:
-        try:
-            return _FORMATS[format]
-        except KeyError:
-            raise RecordError(f"unknown record format {format!r} (known: {known})",
-                              file=str(path)) from None
+        return get_format(format, str(path))
+    from nsbc_rt.records.detect import detect_format
+
+    detected = detect_format(data)
+    if detected is not None:
+        return _FORMATS[detected]
     suffix = path.suffix.lower()
     for fmt in _FORMATS.values():
         if suffix in fmt.suffixes:
             return fmt
     raise RecordError(
-        f"cannot tell the record format from the suffix {path.suffix!r}; "
-        f"pass format= one of: {known}", file=str(path))
+        f"cannot tell the record format from the content or the suffix {path.suffix!r}; "
+        f"pass format= (--format) one of: {', '.join(_FORMATS)}", file=str(path), line=1)
 
 
-def read_record(path: str | Path, format: str | None = None) -> Record:
-    """Read a ground-motion record file.
+def read_channels(path: str | Path, format: str | None = None, *, units: str | None = None,
+                  dt_s: float | None = None) -> list[Record]:
+    """Read every channel of a record file.
 
     Parameters
     ----------
     path
         The file.
     format
-        A name from :func:`record_formats`; if ``None`` it is chosen from the
-        file's suffix (``.AT2`` -> ``"peer-at2"``).
+        A name from :func:`record_formats`; ``None``: recognised from the
+        content (:func:`~nsbc_rt.records.detect.detect_format`), else from the
+        suffix.
+    units
+        Acceleration units where the file does not state them (``g``, ``gal``,
+        ``m/s2``); refused if the file states other units.
+    dt_s
+        Step [s] where the file does not state it (one-column text).
+
+    Returns
+    -------
+    list of Record
+        One per channel, acceleration in [m/s^2]; metadata ``channel_index``
+        (1-based), ``channel`` (name) and ``channels`` (all names) added.
+
+    Raises
+    ------
+    RecordError
+        If the format is unknown or the file cannot be read or parsed; the
+        message names the file and, where it applies, the line.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise RecordError(f"cannot read record: {exc.strerror or exc}", file=str(path)) from exc
+    fmt = _format_for(path, data, format)
+    records = fmt.load()(data, str(path), units=units, dt_s=dt_s)
+    names = [_channel_name(r, k) for k, r in enumerate(records)]
+    out = []
+    for k, record in enumerate(records):
+        meta = dict(record.metadata, channel_index=k + 1, channel=names[k], channels=names)
+        out.append(Record(accel_mps2=record.accel_mps2, dt_s=record.dt_s, metadata=meta))
+    return out
+
+
+def read_record(path: str | Path, format: str | None = None, *, channel: str | int | None = None,
+                units: str | None = None, dt_s: float | None = None) -> Record:
+    """Read one channel of a ground-motion record file.
+
+    Parameters
+    ----------
+    path, format, units, dt_s
+        As :func:`read_channels`.
+    channel
+        A 1-based channel number (int or digits) or a component name
+        (``NS``, ``EW``, ``UD``, ``180``, ``N-S`` ...; case and ``-`` ignored);
+        ``None``: the first horizontal channel, NS where there is one.
 
     Returns
     -------
@@ -192,11 +264,49 @@ def read_record(path: str | Path, format: str | None = None) -> Record:
     Raises
     ------
     RecordError
-        If the format is unknown or the file cannot be read or parsed; the
-        message names the file and, where it applies, the line.
+        As :func:`read_channels`, and for a channel the file does not have.
     """
-    path = Path(path)
-    return _format_for(path, format).load()(path)
+    records = read_channels(path, format, units=units, dt_s=dt_s)
+    return select_channel(records, channel, str(path))
+
+
+def select_channel(records: list[Record], channel: str | int | None,
+                   source: str | None = None) -> Record:
+    """Pick a channel from :func:`read_channels` output (see :func:`read_record`)."""
+    names = [r.metadata.get("channel", str(k + 1)) for k, r in enumerate(records)]
+    listing = ", ".join(f"{k + 1}={n}" for k, n in enumerate(names))
+    if channel is None:
+        from nsbc_rt.records.textio import is_horizontal
+
+        horizontal = [r for r in records if is_horizontal(r.metadata.get("component"))]
+        for record in horizontal:
+            if _normalise(record.metadata.get("component")) in ("NS", "N", "NORTH"):
+                return record
+        return horizontal[0] if horizontal else records[0]
+    text = str(channel).strip()
+    if text.isdigit():
+        index = int(text)
+        if not 1 <= index <= len(records):
+            raise RecordError(f"channel {index} does not exist; the file has {listing}",
+                              file=source)
+        return records[index - 1]
+    wanted = _normalise(text)
+    for record, name in zip(records, names, strict=True):
+        if wanted in (_normalise(name), _normalise(record.metadata.get("component"))):
+            return record
+    raise RecordError(f"no channel {text!r}; the file has {listing}", file=source)
+
+
+def _normalise(name: object) -> str:
+    if name is None:
+        return ""
+    text = str(name).upper().replace("-", "").replace(" ", "").replace("°", "")
+    return text.removesuffix("DEG")
+
+
+def _channel_name(record: Record, index: int) -> str:
+    component = record.metadata.get("component")
+    return str(component) if component not in (None, "") else str(index + 1)
 
 
 # Re-exported last: these modules import Record from this package.
@@ -211,10 +321,13 @@ __all__ = [
     "PreparedReference",
     "Record",
     "RecordFormat",
+    "get_format",
     "prepare_reference",
+    "read_channels",
     "read_record",
     "record_formats",
     "reference_from_arrays",
     "register_format",
+    "select_channel",
     "synthetic_record",
 ]

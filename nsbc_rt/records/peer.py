@@ -126,6 +126,34 @@ def parse_at2(data: bytes, source: str = "<AT2>") -> Record:
     return Record(accel_mps2=values_g * GRAVITY_MPS2, dt_s=dt_s, metadata=metadata)
 
 
+def parse_at2_channels(data: bytes, source: str, *, units: str | None = None,
+                       dt_s: float | None = None) -> list[Record]:
+    """The registry's entry point: :func:`parse_at2` as a one-channel list.
+
+    ``units`` (``g``, ``gal``, ``m/s2``) replaces the assumed g of a header that
+    states no units and is refused if the header states other units; ``dt_s``
+    is refused if it differs from the header's DT.
+    """
+    from nsbc_rt.records.textio import UNIT_FACTORS_MPS2, canonical_units, unit_factor
+
+    record = parse_at2(data, source)
+    meta = dict(record.metadata)
+    npts_line = len(meta["header_lines"])
+    if dt_s is not None and abs(dt_s - record.dt_s) > 1e-9 * record.dt_s:
+        raise RecordError(f"the header says DT = {record.dt_s} s, not {dt_s} s", file=source,
+                          line=npts_line)
+    if units is None or canonical_units(units) == "g":
+        return [record]
+    factor = unit_factor(units, source)
+    if meta["units_stated"]:
+        raise RecordError(f"the header states units of g, not {units!r}", file=source,
+                          line=npts_line)
+    meta["units_in_file"] = canonical_units(units)
+    meta["units_stated"] = True
+    accel = record.accel_mps2 / UNIT_FACTORS_MPS2["g"] * factor
+    return [Record(accel_mps2=accel, dt_s=record.dt_s, metadata=meta)]
+
+
 # --------------------------------------------------------------------------- text
 def _text_lines(data: bytes, source: str) -> list[str]:
     """Decode to text lines (without line ends); refuse empty and binary data."""
