@@ -42,12 +42,9 @@ def _case(text: str) -> tuple[str, str]:
 
 
 def _load_record(args: argparse.Namespace):
-    from nsbc_rt.records import read_record
-    from nsbc_rt.records.synthetic import synthetic_record
+    from nsbc_rt.records.commands import load_record
 
-    if args.record is None:
-        return synthetic_record()
-    return read_record(args.record, format=args.format)
+    return load_record(args)
 
 
 def _run_case(job: tuple) -> dict:
@@ -95,6 +92,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     for _, model in cases:
         build_model(config.model(model))  # fail early: unknown or non-invertible model
+    from nsbc_rt.records.commands import check_table, reference_config
+
     record = _load_record(args)
     plots_dir = None
     if args.plots:
@@ -102,7 +101,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         plots_dir.mkdir(parents=True, exist_ok=True)
     jobs = []
     for scale in args.scale:
-        reference = prepare_reference(record, config.sample_rate_hz, scale, config.reference)
+        reference = prepare_reference(record, config.sample_rate_hz, scale,
+                                      reference_config(args, config))
+        check_table(reference, config, args.record)
         for controller, model in cases:
             jobs.append((config.path, reference, controller, model, plots_dir, args.kernel))
     workers = max(1, min(args.jobs or (os.cpu_count() or 1), len(jobs)))
@@ -180,6 +181,7 @@ def _load_payload(args: argparse.Namespace, config) -> bytes:
     import numpy as np
 
     from nsbc_rt.control.models import build_model
+    from nsbc_rt.records.commands import check_table, reference_config
     from nsbc_rt.records.prepare import prepare_reference
 
     controller, model = _default_case(config)
@@ -187,7 +189,9 @@ def _load_payload(args: argparse.Namespace, config) -> bytes:
     model = args.model or model
     build_model(config.model(model))
     record = _load_record(args)
-    reference = prepare_reference(record, config.sample_rate_hz, args.scale, config.reference)
+    reference = prepare_reference(record, config.sample_rate_hz, args.scale,
+                                  reference_config(args, config))
+    check_table(reference, config, args.record)
     metadata = {
         "controller": controller, "model": model, "scale": args.scale,
         "sample_rate_hz": config.sample_rate_hz,
@@ -301,6 +305,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``nsbc-rt``."""
+    from nsbc_rt.records.commands import add_read_options, add_record_parser
+
     parser = argparse.ArgumentParser(
         prog="nsbc-rt", description="Nonlinear Signal-Based Control for shake tables")
     parser.add_argument("--version", action="version", version=f"nsbc-rt {__version__}")
@@ -313,6 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--record", help="ground-motion record (default: the built-in SYNTHETIC "
                                       "ground motion)")
     sim.add_argument("--format", help="force the record format (default: detect)")
+    add_read_options(sim, with_format=False)
     sim.add_argument("--scale", type=_scales, default=[1.0],
                      help="comma-separated scale factors, e.g. 0.1,0.2,0.4")
     sim.add_argument("--case", type=_case, action="append",
@@ -343,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("record", nargs="?", help="ground-motion record (default: the "
                                                  "built-in SYNTHETIC ground motion)")
         p.add_argument("--format", help="force the record format (default: detect)")
+        add_read_options(p, with_format=False)
         p.add_argument("--scale", type=float, default=1.0, help="scale factor, e.g. 0.8")
         p.add_argument("--controller", choices=("ibc", "nsbc"),
                        help="controller (default: the config's first nsbc case)")
@@ -389,6 +397,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--json", action="store_true", help="one JSON object")
     rep.add_argument("--plots", metavar="DIR", help="write paper-style PNGs")
     rep.set_defaults(func=cmd_report)
+
+    add_record_parser(sub, DEFAULT_CONFIG)
     return parser
 
 

@@ -366,7 +366,8 @@ def test_scale_factor_applied() -> None:
     record = synthetic_record(seed=2)
     full = prepare_reference(record, 1000.0)
     part = prepare_reference(record, 1000.0, scale=0.8)
-    assert part.scale == 0.8 and part.metadata["steps"][5] == {"step": "scale", "scale": 0.8}
+    step = part.metadata["steps"][5]
+    assert part.scale == 0.8 and step["step"] == "scale" and step["factor"] == 0.8
     for name in ("accel_mps2", "vel_mps", "disp_m"):
         np.testing.assert_allclose(getattr(part, name), 0.8 * getattr(full, name), rtol=0,
                                    atol=1e-12 * np.max(np.abs(getattr(full, name))))

@@ -141,12 +141,22 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    """How a record is turned into the reference (window, taper, padding)."""
+    """How a record is turned into the reference (nsbc_rt/records/prepare.py).
+
+    ``baseline`` is ``"mean"`` or ``"linear"`` (least-squares line removed);
+    ``bandpass_hz`` optional zero-phase Butterworth corners [Hz] of order
+    ``bandpass_order`` (0 as a corner: that side open); ``target_pga_mps2``
+    optional PGA [m/s^2] that scale 1.0 means.
+    """
 
     window_s: tuple[float, float | None] = (0.0, None)
     taper_s: float = 0.5
     pad_before_s: float = 0.5
     pad_after_s: float = 3.0
+    baseline: str = "mean"
+    bandpass_hz: tuple[float, float] | None = None
+    bandpass_order: int = 4
+    target_pga_mps2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -262,9 +272,35 @@ def _reference(section: Section) -> ReferenceConfig:
         taper_s=section.non_negative("taper_s", 0.5),
         pad_before_s=section.non_negative("pad_before_s", 0.5),
         pad_after_s=section.non_negative("pad_after_s", 3.0),
+        baseline=_choice(section, "baseline", "mean", ("mean", "linear")),
+        bandpass_hz=_corners(section),
+        bandpass_order=section.integer("bandpass_order", 4, minimum=1),
+        target_pga_mps2=(section.positive("target_pga_mps2", 1.0)
+                         if "target_pga_mps2" in section.data else None),
     )
     section.finish()
     return ref
+
+
+def _choice(section: Section, key: str, default: str, choices: tuple[str, ...]) -> str:
+    value = section.raw(key, default)
+    if value not in choices:
+        raise section.error(key, f"must be one of {', '.join(choices)}, not {value!r}")
+    return value
+
+
+def _corners(section: Section) -> tuple[float, float] | None:
+    """[reference] bandpass_hz = [low, high] (0 = open side), or absent."""
+    if "bandpass_hz" not in section.data:
+        return None
+    value = section.raw("bandpass_hz")
+    if (not isinstance(value, list) or len(value) != 2
+            or any(isinstance(v, bool) or not isinstance(v, int | float) for v in value)):
+        raise section.error("bandpass_hz", f"must be [low, high] in Hz, not {value!r}")
+    low, high = float(value[0]), float(value[1])
+    if low < 0 or high < 0 or (low == 0 and high == 0) or (high > 0 and low >= high):
+        raise section.error("bandpass_hz", f"needs 0 <= low < high (0 = open), not {value!r}")
+    return low, high
 
 
 def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:

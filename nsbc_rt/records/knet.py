@@ -117,8 +117,9 @@ def parse_knet(data: bytes, source: str, *, units: str | None = None,
     numerator, denominator = float(scale.group(1)), float(scale.group(3))
 
     counts, value_lines = _counts(lines, HEADER_LINES, source)
-    offset = float(np.mean(counts))
-    gal_per_count = numerator / denominator
+    with np.errstate(over="ignore", invalid="ignore"):
+        offset = float(np.mean(counts))
+        gal = (counts - offset) * (numerator / denominator)
     duration = fields["Duration Time(s)"]
     expected = None
     try:
@@ -147,7 +148,7 @@ def parse_knet(data: bytes, source: str, *, units: str | None = None,
         units_stated=True,
         header_lines=lines[:HEADER_LINES],
     )
-    return [make_channel((counts - offset) * gal_per_count, value_lines, 0.01, file_dt,
+    return [make_channel(gal, value_lines, 0.01, file_dt,
                          metadata, source, dt_line=line_of["Sampling Freq(Hz)"])]
 
 

@@ -111,7 +111,14 @@ def parse_at2(data: bytes, source: str = "<AT2>") -> Record:
     header_index, npts, dt_s = _find_npts_line(lines, source)
     header = lines[: header_index + 1]
     units_stated = _check_units(header, source)
-    values_g = _parse_values(lines, header_index + 1, npts, source, header_index + 1)
+    values_g, value_lines = _parse_values(lines, header_index + 1, npts, source,
+                                          header_index + 1)
+    with np.errstate(over="ignore"):
+        accel = values_g * GRAVITY_MPS2
+    overflow = np.flatnonzero(~np.isfinite(accel))
+    if overflow.size:
+        raise RecordError(f"value {values_g[overflow[0]]!r} g overflows when converted to "
+                          "m/s^2", file=source, line=value_lines[overflow[0]])
     metadata = _header_metadata(header)
     metadata.update(
         format="peer-at2",
@@ -123,7 +130,7 @@ def parse_at2(data: bytes, source: str = "<AT2>") -> Record:
         header_lines=list(header),
         gravity_mps2=GRAVITY_MPS2,
     )
-    return Record(accel_mps2=values_g * GRAVITY_MPS2, dt_s=dt_s, metadata=metadata)
+    return Record(accel_mps2=accel, dt_s=dt_s, metadata=metadata)
 
 
 def parse_at2_channels(data: bytes, source: str, *, units: str | None = None,
@@ -278,9 +285,10 @@ def _header_metadata(header: list[str]) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------- values
 def _parse_values(lines: list[str], first: int, npts: int, source: str,
-                  npts_line: int) -> np.ndarray:
-    """NPTS values [g] from ``lines[first:]``; RecordError naming the line otherwise."""
+                  npts_line: int) -> tuple[np.ndarray, list[int]]:
+    """NPTS values [g] from ``lines[first:]`` and the line of each; RecordError otherwise."""
     values: list[float] = []
+    where: list[int] = []
     for index in range(first, len(lines)):
         text = lines[index]
         line = index + 1
@@ -302,12 +310,13 @@ def _parse_values(lines: list[str], first: int, npts: int, source: str,
                     raise RecordError(f"expected a finite number, found {_quote(number)}",
                                       file=source, line=line)
                 values.append(value)
+                where.append(line)
     if len(values) < npts:
         last = max(len(lines), first)
         raise RecordError(
             f"file ends after {len(values)} of NPTS = {npts} values (line {npts_line}): "
             "expected more data (truncated file?)", file=source, line=last)
-    return np.asarray(values, dtype=np.float64)
+    return np.asarray(values, dtype=np.float64), where
 
 
 def _to_float(text: str) -> float:

@@ -5,15 +5,26 @@ The steps, in this order, each logged with its parameters in
 
 1. ``window``: keep ``config.window_s = (start, end)`` [s], half-open
    ``start <= t < end`` (``end=None``: to the end of the record);
-2. ``remove_mean``: subtract the window's mean (zeroth-order baseline);
+2. ``remove_mean`` (``config.baseline = "mean"``, zeroth-order baseline) or
+   ``remove_linear`` (``"linear"``: the least-squares line,
+   :func:`scipy.signal.detrend`);
 3. ``taper``: half-cosine ramps of ``config.taper_s`` [s] at both ends, from an
    exact zero at the first and last sample;
 4. ``pad``: ``config.pad_before_s`` / ``config.pad_after_s`` [s] of zeros;
-5. ``resample``: :func:`scipy.signal.resample_poly` by the rational factor
+5. ``bandpass`` (only if ``config.bandpass_hz``): zero-phase Butterworth of
+   order ``config.bandpass_order`` (:func:`scipy.signal.sosfiltfilt` without
+   extension padding, so its amplitude response is squared and its phase
+   zero), corners in Hz, a 0 corner leaves that side open (pure low- or
+   high-pass).  It runs on the tapered, zero-padded record, as usual for
+   acausal filters (Boore 2005): filtering the window itself (which may start
+   or end in strong motion) would put the filter's end transients into the
+   velocity and displacement;
+6. ``resample``: :func:`scipy.signal.resample_poly` by the rational factor
    ``up/down = dt * sample_rate_hz`` (its Kaiser-windowed FIR is the
    anti-aliasing / anti-imaging filter); skipped if the factor is 1;
-6. ``scale``: multiply by ``scale``;
-7. ``rest_correction``: integrate to velocity and displacement (trapezoid) and
+7. ``scale``: multiply by ``scale`` (with ``config.target_pga_mps2``, first by
+   ``target / PGA`` so that scale 1.0 means that PGA);
+8. ``rest_correction``: integrate to velocity and displacement (trapezoid) and
    subtract the quintic baseline correction of :func:`integrate_to_rest`, so
    that velocity and displacement start and end at rest exactly.
 
@@ -204,10 +215,16 @@ def reference_from_arrays(accel_mps2: np.ndarray, sample_rate_hz: float, *,
                       first_sample=first, n_samples=int(accel.size),
                       clipped_to_record_end=clipped))
 
-    # 2. remove mean
-    mean = float(np.mean(accel))
-    accel -= mean
-    steps.append(dict(step="remove_mean", mean_mps2=mean))
+    # 2. baseline
+    if config.baseline == "linear":
+        trend = accel - signal.detrend(accel, type="linear")
+        accel = accel - trend
+        steps.append(dict(step="remove_linear", start_mps2=float(trend[0]),
+                          end_mps2=float(trend[-1])))
+    else:
+        mean = float(np.mean(accel))
+        accel -= mean
+        steps.append(dict(step="remove_mean", mean_mps2=mean))
 
     # 3. cosine tapers
     n_taper = round(config.taper_s / dt)
@@ -227,19 +244,33 @@ def reference_from_arrays(accel_mps2: np.ndarray, sample_rate_hz: float, *,
     accel = np.concatenate([np.zeros(n_before), accel, np.zeros(n_after)])
     steps.append(dict(step="pad", pad_before_s=n_before * dt, pad_after_s=n_after * dt))
 
-    # 5. resample
-    up, down = _resample_ratio(dt, fs, source)
+    # 5. optional zero-phase band-pass
+    if config.bandpass_hz is not None:
+        accel = _bandpass(accel, dt, config.bandpass_hz, config.bandpass_order, source)
+        steps.append(dict(step="bandpass", method="scipy.signal.sosfiltfilt (Butterworth)",
+                          corners_hz=list(config.bandpass_hz), order=config.bandpass_order))
+
+    # 6. resample
+    up, down = resample_ratio(dt, fs, source)
     if up != down:
         accel = signal.resample_poly(accel, up, down, window=RESAMPLE_WINDOW)
     steps.append(dict(step="resample", method="scipy.signal.resample_poly", up=up, down=down,
                       window=RESAMPLE_WINDOW, from_dt_s=dt, to_sample_rate_hz=fs,
                       applied=up != down))
 
-    # 6. scale
-    accel *= scale
-    steps.append(dict(step="scale", scale=scale))
+    # 7. scale
+    factor = scale
+    pga_before = float(np.max(np.abs(accel)))
+    if config.target_pga_mps2 is not None:
+        if pga_before == 0.0:
+            raise RecordError("cannot scale to a target PGA: the record is all zeros",
+                              file=source)
+        factor = scale * config.target_pga_mps2 / pga_before
+    accel *= factor
+    steps.append(dict(step="scale", scale=scale, target_pga_mps2=config.target_pga_mps2,
+                      pga_before_mps2=pga_before, factor=factor))
 
-    # 7. at rest at both ends
+    # 8. at rest at both ends
     rest = integrate_to_rest(accel, fs)
     steps.append(dict(
         step="rest_correction", method="quintic displacement polynomial (integrate_to_rest)",
@@ -314,7 +345,25 @@ def integrate_to_rest(accel_mps2: np.ndarray, sample_rate_hz: float) -> RestInte
     return RestIntegration(accel_c, vel_c, disp_c, correction, float(vel[-1]), float(disp[-1]))
 
 
-def _resample_ratio(dt_s: float, sample_rate_hz: float, source: str | None) -> tuple[int, int]:
+def _bandpass(accel: np.ndarray, dt: float, corners_hz: tuple[float, float], order: int,
+              source: str | None) -> np.ndarray:
+    """Zero-phase Butterworth band-, high- or low-pass (a 0 corner is open)."""
+    nyquist = 0.5 / dt
+    low, high = corners_hz
+    if high >= nyquist:
+        raise RecordError(f"band-pass upper corner {high} Hz is not below the record's "
+                          f"Nyquist frequency {nyquist:g} Hz", file=source)
+    if low > 0 and high > 0:
+        sos = signal.butter(order, [low, high], btype="bandpass", fs=1.0 / dt, output="sos")
+    elif low > 0:
+        sos = signal.butter(order, low, btype="highpass", fs=1.0 / dt, output="sos")
+    else:
+        sos = signal.butter(order, high, btype="lowpass", fs=1.0 / dt, output="sos")
+    return signal.sosfiltfilt(sos, accel, padtype=None)
+
+
+def resample_ratio(dt_s: float, sample_rate_hz: float,
+                   source: str | None) -> tuple[int, int]:
     """(up, down) with up/down == dt * fs, both <= MAX_RESAMPLE_TERM."""
     ratio = dt_s * sample_rate_hz
     fraction = Fraction(ratio).limit_denominator(MAX_RESAMPLE_TERM)

@@ -85,6 +85,8 @@ def parse_text(data: bytes, source: str, *, units: str | None = None,
             header.append((index + 1, text))
             continue
         tokens = [t for t in _SPLIT_RE.split(text) if t]
+        if not tokens:  # only separators
+            continue
         if ncols is None and not all(NUMBER_RE.fullmatch(t) for t in tokens):
             if len(header) >= MAX_HEADER_LINES:
                 raise RecordError(f"expected numbers, found {quote(text)} (more than "

@@ -96,6 +96,8 @@ def text_lines(data: bytes, source: str, what: str,
     lines = _LINE_BREAK_RE.split(text.rstrip("\x1a"))
     if lines and lines[-1] == "":
         lines.pop()
+    if not any(line.strip() for line in lines):
+        raise RecordError(f"file holds no text; expected {what}", file=source, line=1)
     return lines, encoding
 
 

@@ -163,6 +163,10 @@ class SupervisorLimits:
         windows that counts as growing [-] (> 1; 1.4 per 50 ms is an amplitude
         growth rate of ln(1.4) / 0.1 s = 3.4 /s); sigma rms below which a window
         never grows [m/s^2]; growing windows in a row that trip [-].
+    actuator_force_N
+        Force rating of the table's actuator [N]; checked before a run, against
+        (table + specimen mass) x peak reference acceleration
+        (nsbc_rt/records/capability.py), never per sample.  Unset: not checked.
     """
 
     drive_stroke_m: float = 0.45
@@ -185,6 +189,7 @@ class SupervisorLimits:
     growth_floor_mps2: float = 0.3
     growth_windows: int = 6
     sensor_stuck_samples: int = 50
+    actuator_force_N: float | None = None
 
     def as_array(self, sample_rate_hz: float) -> np.ndarray:
         """The limits in the per-sample units of :func:`supervise` (layout ``L_*``).
@@ -256,6 +261,9 @@ def limits_from_mapping(data: Mapping, file: str, key: str = "safety") -> Superv
     for name in names:
         default = getattr(defaults, name)
         value = data.get(name, default)
+        if default is None and value is None:  # optional and not given
+            values[name] = None
+            continue
         if isinstance(default, bool):
             if not isinstance(value, bool):
                 raise error(name, f"must be true or false, not {value!r}")

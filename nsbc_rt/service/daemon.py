@@ -31,6 +31,7 @@ import numpy as np
 from nsbc_rt.config import Config, load_config
 from nsbc_rt.control.design import design_from_config
 from nsbc_rt.errors import ConfigError, NsbcError
+from nsbc_rt.records.capability import check_capability, table_limits
 from nsbc_rt.rt.controller import pack_design
 from nsbc_rt.rt.ring import EventRing, SampleRing
 from nsbc_rt.rt.supervisor import describe_flags
@@ -287,13 +288,12 @@ class Daemon:
         if mode not in ("ibc", "nsbc"):
             raise PayloadError(f"controller must be 'ibc' or 'nsbc', not {mode!r}")
         design = design_from_config(config, mode, model)  # ConfigError/ModelError: refused
-        limits = config.safety
-        peak_disp = float(np.max(np.abs(arrays["reference_disp"])))
-        if peak_disp > limits.drive_stroke_m:
-            raise PayloadError(
-                f"reference displacement peaks at {peak_disp:.4f} m, beyond the stroke "
-                f"limit {limits.drive_stroke_m} m; the largest scale that fits is "
-                f"{metadata.get('scale', 1.0) * limits.drive_stroke_m / peak_disp:.3f}")
+        # the same check as load/simulate/run/record inspect (records/capability.py)
+        capability = check_capability(arrays["reference_accel"], arrays["reference_vel"],
+                                      arrays["reference_disp"], table_limits(config),
+                                      float(metadata.get("scale", 1.0)))
+        if not capability.fits:
+            raise PayloadError(capability.message())
         run_id = self._next_run_id()
         run_dir = self.run_dir
         plan = run_dir / f"run-{run_id}.plan.npz"
