@@ -205,11 +205,11 @@ def _load_payload(args: argparse.Namespace, config) -> bytes:
     return buffer.getvalue()
 
 
-def _client(args: argparse.Namespace):
+def _client(args: argparse.Namespace, config=None):
     from nsbc_rt.config import load_config
     from nsbc_rt.service.client import DaemonClient
 
-    config = load_config(args.config)
+    config = load_config(args.config) if config is None else config
     return config, DaemonClient(config.daemon, wait_s=getattr(args, "wait", 0.0))
 
 
@@ -222,9 +222,13 @@ def cmd_daemon(args: argparse.Namespace) -> int:
 
 def cmd_command(args: argparse.Namespace) -> int:
     """``load``, ``arm``, ``start``, ``stop``, ``abort``, ``clear``, ``status``..."""
-    config, client = _client(args)
+    from nsbc_rt.config import load_config
+
+    config = load_config(args.config)
+    # the record is read, prepared and checked before the daemon is contacted
+    payload = _load_payload(args, config) if args.command == "load" else b""
+    config, client = _client(args, config)
     with client:
-        payload = _load_payload(args, config) if args.command == "load" else b""
         reply = client.request(args.command, payload)
     if getattr(args, "json", False):
         print(json.dumps(reply))
@@ -241,11 +245,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from nsbc_rt.config import load_config
     from nsbc_rt.service.report import find_run_logs, report_run, wait_for_log
 
-    config, client = _client(args)
+    config = load_config(args.config)
+    payload = _load_payload(args, config)  # refused here, before the daemon is contacted
+    config, client = _client(args, config)
     with client:
-        loaded = client.request("load", _load_payload(args, config))
+        loaded = client.request("load", payload)
         client.request("arm")
         client.request("start")
         total = int(loaded["samples"])
