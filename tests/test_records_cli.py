@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import json
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
 from helpers import cli
 
 from nsbc_rt.records import read_record
-from tests.conftest import REPO_ROOT
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG = str(REPO_ROOT / "configs" / "paper-sim.toml")
 
 

@@ -182,3 +182,18 @@ def test_text_errors(tmp_path, text, kwargs, line, message) -> None:
     with pytest.raises(RecordError, match=message) as info:
         read_record(path, **kwargs)
     assert info.value.file == str(path) and info.value.line == line
+
+
+@pytest.mark.parametrize("name", sorted({row[0] for row in README}))
+def test_line_endings_do_not_matter(record_path, tmp_path, name) -> None:
+    # JMA's own downloads are often CRLF, the shared copies LF (README); CSMIP is CRLF
+    data = record_path(name).read_bytes()
+    lf = data.replace(b"\r\n", b"\n")
+    expected = [r.accel_mps2 for r in read_channels(record_path(name), units=_units_for(name))]
+    for variant, content in (("crlf", lf.replace(b"\n", b"\r\n")), ("lf", lf)):
+        path = tmp_path / f"{variant}_{name}"
+        path.write_bytes(content)
+        got = [r.accel_mps2 for r in read_channels(path, units=_units_for(name))]
+        assert len(got) == len(expected)
+        for a, b in zip(got, expected, strict=True):
+            np.testing.assert_array_equal(a, b)

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import math
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,8 +34,8 @@ from nsbc_rt.records.intensity import (
     response_spectrum,
     significant_duration,
 )
-from tests.conftest import REPO_ROOT
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = ["kobe1995_jma_ns.AT2", "elcentro1940_ns_ngawest2.AT2", "elcentro1940_ns_peknold.AT2",
           "elcentro1940_ns_timeacc.dat", "taft1952_021.AT2", "tohoku2011_knet_myg004.NS",
           "noto2024_jma_suzu_47274.csv", "noto2024_jma_wajima_67016.csv",
