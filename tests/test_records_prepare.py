@@ -240,3 +240,25 @@ def test_nsbc_on_a_sliding_jma_record(record_path) -> None:
     assert nsbc["slid"] and ibc["slid"]
     assert nsbc["S_f"] >= 97.0, nsbc
     assert ibc["S_f"] < nsbc["S_f"] - 20.0, (ibc, nsbc)  # measured 21.5 vs 99.1
+
+
+def test_the_daemon_refuses_with_the_same_check(record_path, config) -> None:
+    # the daemon's load command runs check_capability on the arrays it receives, so a
+    # payload that bypasses the CLI's check is refused with the same numbers
+    import io
+    import types
+
+    from nsbc_rt.service.daemon import Daemon, PayloadError
+
+    kobe = read_record(record_path("kobe1995_jma_ns.AT2"))
+    ref = prepare_reference(kobe, config.sample_rate_hz, 2.5, config.reference)
+    buffer = io.BytesIO()
+    np.savez(buffer, reference_accel=ref.accel_mps2, reference_vel=ref.vel_mps,
+             reference_disp=ref.disp_m, metadata=np.array(json.dumps(
+                 {"controller": "nsbc", "model": "LM1", "scale": 2.5,
+                  "sample_rate_hz": config.sample_rate_hz})))
+    expected = check_reference(ref, table_limits(config)).message()
+    with pytest.raises(PayloadError) as info:
+        Daemon._load(types.SimpleNamespace(config=config), buffer.getvalue())
+    assert str(info.value) == expected
+    assert "beyond the stroke limit 0.45 m" in expected and "fits is 2.015" in expected
