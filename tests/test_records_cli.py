@@ -69,6 +69,15 @@ def test_convert_round_trip(record_path, tmp_path) -> None:
         assert abs(data["disp_m"][-1]) < 1e-3 and abs(data["vel_mps"][-1]) < 1e-6
         meta = json.loads(str(data["metadata"]))
     assert [s["step"] for s in meta["steps"]][4] == "bandpass"
+    target = tmp_path / "target.npz"
+    proc = run("record", "convert", str(source), str(target), "--prepared", "--config", CONFIG,
+               "--window", "80,120", "--target-pga", "5.0", "--scale", "0.5")
+    assert proc.returncode == 0, proc.stderr
+    with np.load(target) as data:
+        meta = json.loads(str(data["metadata"]))
+    scale = next(s for s in meta["steps"] if s["step"] == "scale")
+    assert scale["target_pga_mps2"] == 5.0
+    assert scale["factor"] == pytest.approx(0.5 * 5.0 / scale["pga_before_mps2"])
 
 
 @pytest.mark.parametrize(("args", "text"), [

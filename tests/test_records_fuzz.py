@@ -34,6 +34,7 @@ SEEDS = {
 }
 # NSBC_FUZZ_EXAMPLES=2000 for a long local run
 FUZZ = settings(max_examples=int(os.environ.get("NSBC_FUZZ_EXAMPLES", "60")), deadline=None,
+                database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 NASTY = [b"nan", b"NaN", b"inf", b"-inf", b"1e999", b"-1e308", b"1e308", b"9.9e307",
          b"-1.7e308", b"9" * 400, b"1e-400",

@@ -1,5 +1,6 @@
 """Command-line pieces for records: ``nsbc-rt record inspect|convert`` and the options
-``--format/--units/--channel/--dt/--window`` of every command that reads a record.
+``--format/--units/--channel/--dt/--window/--bandpass/--target-pga`` of every command that
+reads a record.
 
 ``nsbc_rt/cli.py`` only wires these in (:func:`add_record_parser`,
 :func:`add_read_options`, :func:`load_record`, :func:`reference_config`,
@@ -63,7 +64,7 @@ def _positive(text: str) -> float:
 
 def add_read_options(parser: argparse.ArgumentParser, *, with_format: bool = True,
                      with_window: bool = True) -> None:
-    """Add ``--format --units --channel --dt [--window]`` to a subcommand."""
+    """Add ``--format --units --channel --dt [--window --bandpass --target-pga]``."""
     from nsbc_rt.records import record_formats
 
     if with_format:
@@ -84,6 +85,9 @@ def add_read_options(parser: argparse.ArgumentParser, *, with_format: bool = Tru
                             help="zero-phase Butterworth band-pass [Hz] before the table "
                             "(0 = open side, e.g. 0.1,0 high-pass; default: the config's "
                             "[reference] bandpass_hz)")
+        parser.add_argument("--target-pga", type=_positive, metavar="MPS2",
+                            help="scale 1.0 means this PGA [m/s^2]; --scale multiplies on "
+                            "top (default: the config's [reference] target_pga_mps2)")
 
 
 def load_record(args: argparse.Namespace):
@@ -99,12 +103,14 @@ def load_record(args: argparse.Namespace):
 
 
 def reference_config(args: argparse.Namespace, config):
-    """The config's ``[reference]``, with ``--window`` and ``--bandpass`` applied."""
+    """The config's ``[reference]``, with ``--window/--bandpass/--target-pga`` applied."""
     changes = {}
     if getattr(args, "window", None) is not None:
         changes["window_s"] = args.window
     if getattr(args, "bandpass", None) is not None:
         changes["bandpass_hz"] = args.bandpass
+    if getattr(args, "target_pga", None) is not None:
+        changes["target_pga_mps2"] = args.target_pga
     return dataclasses.replace(config.reference, **changes) if changes else config.reference
 
 
