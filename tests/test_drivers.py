@@ -216,7 +216,7 @@ def test_recording_keys_shapes_and_capacity():
     expected = {"time_s", "table_accel_true", "table_accel", "table_disp_true", "table_disp",
                 "table_vel", "drive", "delayed_drive", "sliding_disp", "sliding_vel",
                 "friction_coeff", "slipping", "storey_drift", "storey_shear", "storey_z1",
-                "storey_z2", "stroke_hits"}
+                "storey_z2", "stroke_hits", "actuator_force", "effective_drive"}
     assert set(rec) == expected
     for key, value in rec.items():
         assert len(value) == 50, key

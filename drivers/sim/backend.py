@@ -25,7 +25,9 @@ import numpy as np
 from drivers.base import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, MEASUREMENT_SIZE, Driver
 from drivers.sim.faults import FaultInjector
 from drivers.sim.layout import (
+    R_ACTUATOR_FORCE,
     R_DELAYED_DRIVE,
+    R_EFFECTIVE_DRIVE,
     R_FRICTION_COEFF,
     R_SLIDING_DISP,
     R_SLIDING_VEL,
@@ -174,7 +176,9 @@ class SimPlantDriver(Driver):
         just after kT) [m]; ``sliding_disp``, ``sliding_vel`` [m, m/s];
         ``friction_coeff`` F1/(M g) [-]; ``slipping`` (bool); ``storey_drift``
         [m], ``storey_shear`` [N], ``storey_z1``, ``storey_z2`` [m], each of
-        shape (n, N); ``stroke_hits`` (cumulative count, int).
+        shape (n, N); ``stroke_hits`` (cumulative count, int); ``actuator_force``
+        [N] and ``effective_drive`` q [m] (u without the actuator mode of
+        ``[plant.table]``).
         """
         n = self._recorded
         rec = self._record[:n]
@@ -205,4 +209,6 @@ class SimPlantDriver(Driver):
             "storey_z1": storey_columns(RS_Z1),
             "storey_z2": storey_columns(RS_Z2),
             "stroke_hits": column(R_STROKE_HITS).astype(np.int64),
+            "actuator_force": column(R_ACTUATOR_FORCE),
+            "effective_drive": column(R_EFFECTIVE_DRIVE),
         }

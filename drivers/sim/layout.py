@@ -39,7 +39,7 @@ P_H_EARLY = 17            # their size [s]
 P_N_SUB_LATE = 18         # substeps over [kT + theta T, (k+1) T)
 P_H_LATE = 19             # their size [s]
 P_N_STOREYS = 20          # N
-P_N_STATE = 21            # number of integrated states, 4 + 4 N
+P_N_STATE = 21            # number of integrated states, 6 + 4 N
 P_ACCEL_NOISE = 22        # [m/s^2] rms
 P_DISP_NOISE = 23         # [m] rms
 P_NOISE_ROWS = 24         # rows of (accel, disp) noise in the noise section
@@ -48,7 +48,15 @@ P_OFF_HIST = 26
 P_OFF_WORK = 27
 P_OFF_OUT = 28
 P_OFF_NOISE = 29
-P_STOREY0 = 30            # first storey block
+# table/actuator effects ([plant.table], docs/TABLE_EFFECTS.md); all zero when off
+P_MODE_ENABLED = 30       # 1.0: the actuator mode filters the drive; 0.0: the table sees u
+P_MODE_OMEGA = 31         # omega_a = 2 pi f_a of the actuator mode [rad/s]
+P_MODE_ZETA_SMALL = 32    # zeta_a at small actuator force [-]
+P_MODE_ZETA_LARGE = 33    # zeta_a at large actuator force [-]
+P_MODE_FORCE_REF = 34     # F_ref of the damping law [N]
+P_BEARING_FRICTION = 35   # F_b: Coulomb friction of the table's bearings [N]
+P_BEARING_VEL = 36        # v_b: its tanh smoothing velocity [m/s]
+P_STOREY0 = 37            # first storey block
 SP_MASS = 0               # m_i [kg]
 SP_DAMPING = 1            # c_i [N s/m]
 SP_K_DRIFT = 2            # r2 k [N/m]   (eq 23; k for a linear spring)
@@ -64,7 +72,9 @@ X_TABLE_DISP = 0          # y0 [m]
 X_TABLE_VEL = 1           # v0 [m/s]
 X_SLIDING_DISP = 2        # x1 = y1 - y0 [m]
 X_SLIDING_VEL = 3         # dx1/dt [m/s]
-X_STOREY0 = 4
+X_ACT_DRIVE = 4           # q: the drive after the actuator mode [m] (0 when the mode is off)
+X_ACT_RATE = 5            # dq/dt [m/s]
+X_STOREY0 = 6
 XS_DRIFT = 0              # delta_i [m]
 XS_DRIFT_VEL = 1          # d delta_i / dt [m/s]
 XS_Z1 = 2                 # z_i1 [m]
@@ -86,7 +96,9 @@ R_SLIDING_VEL = MEASUREMENT_SIZE + 5        # [m/s]
 R_FRICTION_COEFF = MEASUREMENT_SIZE + 6     # F1 / (M g), signed [-]
 R_SLIPPING = MEASUREMENT_SIZE + 7           # 1.0 slip, 0.0 stick
 R_STROKE_HITS = MEASUREMENT_SIZE + 8        # cumulative end-stop impacts [-]
-R_STOREY0 = MEASUREMENT_SIZE + 9
+R_ACTUATOR_FORCE = MEASUREMENT_SIZE + 9    # k0 q - c0 v0 - k0 y0 (q = u without mode) [N]
+R_EFFECTIVE_DRIVE = MEASUREMENT_SIZE + 10   # q, the drive the table responds to [m]
+R_STOREY0 = MEASUREMENT_SIZE + 11
 RS_DRIFT = 0                                # [m]
 RS_SHEAR = 1                                # f_i = c_i d(delta_i)/dt + f_ki [N]
 RS_Z1 = 2                                   # [m]
@@ -150,7 +162,9 @@ def pack_params(system: SystemParams, plant: PlantConfig, sample_rate_hz: float)
         raise ConfigError(f"plant lists {len(springs)} storey springs for {len(storeys)} "
                           "storeys", key="plant.storey")
     period = 1.0 / sample_rate_hz
-    whole, frac = split_delay(system.delay_s, sample_rate_hz)
+    table = plant.table
+    # extra actuator delay adds to the table's pure delay tau
+    whole, frac = split_delay(system.delay_s + table.extra_delay_s, sample_rate_hz)
     n_early, h_early = _substeps(frac * period, plant.substep_s)
     n_late, h_late = _substeps((1.0 - frac) * period, plant.substep_s)
     friction = plant.friction
@@ -181,6 +195,14 @@ def pack_params(system: SystemParams, plant: PlantConfig, sample_rate_hz: float)
     params[P_ACCEL_NOISE] = plant.accel_noise_rms_mps2
     params[P_DISP_NOISE] = plant.disp_noise_rms_m
     params[P_NOISE_ROWS] = NOISE_ROWS
+    if table.mode_enabled:
+        params[P_MODE_ENABLED] = 1.0
+        params[P_MODE_OMEGA] = 2.0 * math.pi * table.mode_freq_hz
+        params[P_MODE_ZETA_SMALL] = table.mode_damping_small
+        params[P_MODE_ZETA_LARGE] = table.mode_damping_large
+        params[P_MODE_FORCE_REF] = table.mode_force_ref_N
+    params[P_BEARING_FRICTION] = table.bearing_friction_N
+    params[P_BEARING_VEL] = table.bearing_smoothing_mps
     for index, (storey, spring) in enumerate(zip(storeys, springs, strict=True)):
         base = P_STOREY0 + STOREY_PARAMS * index
         k = storey.stiffness_N_per_m

@@ -8,8 +8,9 @@ damper and a linear or trilinear hysteretic spring (eq 23).
 
 State (relative coordinates), see the ``X_*`` constants:
 table displacement/velocity y0, v0; sliding displacement x1 = y1 - y0 and its
-velocity; per storey the drift delta_i = y_i - y_{i-1}, its velocity, and the
-hysteretic variables z_i1, z_i2.
+velocity; the actuator mode's q, q' (``[plant.table]``, zero when off); per
+storey the drift delta_i = y_i - y_{i-1}, its velocity, and the hysteretic
+variables z_i1, z_i2.
 
 Delay semantics (identical to the controller's discrete model): with
 ``tau = (d + theta) T``, over ``[kT, kT + theta T)`` the table sees u[k-d-1]
@@ -43,6 +44,8 @@ from drivers.base import (
 from drivers.sim.layout import (
     NOISE_ROWS,
     P_ACCEL_NOISE,
+    P_BEARING_FRICTION,
+    P_BEARING_VEL,
     P_DELAY_SAMPLES,
     P_DISP_NOISE,
     P_EPS_V,
@@ -51,6 +54,11 @@ from drivers.sim.layout import (
     P_H_EARLY,
     P_H_LATE,
     P_HIST_LEN,
+    P_MODE_ENABLED,
+    P_MODE_FORCE_REF,
+    P_MODE_OMEGA,
+    P_MODE_ZETA_LARGE,
+    P_MODE_ZETA_SMALL,
     P_MU_MAX,
     P_MU_MIN,
     P_N_STATE,
@@ -73,7 +81,9 @@ from drivers.sim.layout import (
     P_TABLE_MASS,
     P_TABLE_STIFFNESS,
     P_WEIGHT,
+    R_ACTUATOR_FORCE,
     R_DELAYED_DRIVE,
+    R_EFFECTIVE_DRIVE,
     R_FRICTION_COEFF,
     R_SLIDING_DISP,
     R_SLIDING_VEL,
@@ -98,6 +108,8 @@ from drivers.sim.layout import (
     STOREY_PARAMS,
     STOREY_REPORTS,
     STOREY_STATES,
+    X_ACT_DRIVE,
+    X_ACT_RATE,
     X_SLIDING_DISP,
     X_SLIDING_VEL,
     X_STOREY0,
@@ -205,6 +217,41 @@ def _end_stop(buf, st, n_state):
     return True
 
 
+@register_jitable
+def _table_drive(buf, x_off, u):
+    """The drive the table responds to [m]: q of the actuator mode, or u without it.
+
+    Real-time: pure arithmetic.
+    """
+    if buf[P_MODE_ENABLED] != 0.0:
+        return buf[x_off + X_ACT_DRIVE]
+    return u
+
+
+@register_jitable
+def _bearing_force(buf, table_vel):
+    """-F_b tanh(v0 / v_b): smoothed Coulomb friction of the bearings [N].
+
+    Real-time: pure arithmetic.
+    """
+    friction = buf[P_BEARING_FRICTION]
+    if friction == 0.0:
+        return 0.0
+    return -friction * math.tanh(table_vel / buf[P_BEARING_VEL])
+
+
+@register_jitable
+def _mode_damping(buf, force):
+    """zeta_a(F) = zeta_s + (zeta_l - zeta_s) x / (1 + x), x = (F / F_ref)^2 [-].
+
+    Real-time: pure arithmetic.
+    """
+    x = force / buf[P_MODE_FORCE_REF]
+    x = x * x
+    return buf[P_MODE_ZETA_SMALL] + (buf[P_MODE_ZETA_LARGE] - buf[P_MODE_ZETA_SMALL]) * x / (
+        1.0 + x)
+
+
 def _advance_impl(buf, sample, drive):
     """Store u[sample] = ``drive`` [m], integrate to (sample + 1) T, fill the report.
 
@@ -217,7 +264,10 @@ def _advance_impl(buf, sample, drive):
     sets x1' = 0.  Slip with direction s: F1 = -s mu(|x1'|) M g (eq 24),
     m0 a0 = k0 u - c0 v0 - k0 y0 - F1 (eq 8), m1 a1 = F1 + f_2; s = sign(x1')
     outside the stick band, -sign(F_ex) at breakaway.  Storeys (eq 22-23):
-    a_i = (f_{i+1} - f_i) / m_i.  The measurement at (sample + 1) T is the
+    a_i = (f_{i+1} - f_i) / m_i.  Table effects (``[plant.table]``): with the
+    actuator mode the table responds to q (q'' = omega_a^2 (u - q) - 2
+    zeta_a(F) omega_a q') in place of u, and the bearing force
+    -F_b tanh(v0/v_b) acts on the table in both modes.  The measurement at (sample + 1) T is the
     right limit: one more mode decision and derivative, no step.
 
     Real-time: pure arithmetic on the preallocated buffer, no allocation.
@@ -244,6 +294,9 @@ def _advance_impl(buf, sample, drive):
     eps_v = buf[P_EPS_V]
     static_friction = buf[P_STATIC_FRICTION]
     locked = buf[P_FRICTION_ENABLED] == 0.0
+    mode_on = buf[P_MODE_ENABLED] != 0.0
+    omega_a = buf[P_MODE_OMEGA]
+    actuator_force = 0.0
     n_early = 0
     n_total = 0
     if sample >= 0:
@@ -278,8 +331,9 @@ def _advance_impl(buf, sample, drive):
             direction = 1.0 if buf[st + X_SLIDING_VEL] > 0.0 else -1.0
         else:
             base_shear = _storey_force(buf, st, 0) if n_storeys > 0 else 0.0
-            stuck_accel = (k0 * u - c0 * buf[st + X_TABLE_VEL] - k0 * buf[st + X_TABLE_DISP]
-                           + base_shear) / stick_mass
+            stuck_accel = (k0 * _table_drive(buf, st, u) - c0 * buf[st + X_TABLE_VEL]
+                           - k0 * buf[st + X_TABLE_DISP] + base_shear
+                           + _bearing_force(buf, buf[st + X_TABLE_VEL])) / stick_mass
             stuck_force = sliding_mass * stuck_accel - base_shear     # F_ex
             if abs(stuck_force) < static_friction:
                 slipping = False
@@ -299,7 +353,19 @@ def _advance_impl(buf, sample, drive):
             # derivative at the stage state into the slope section
             table_vel = buf[wk + X_TABLE_VEL]
             sliding_vel = buf[wk + X_SLIDING_VEL]
-            drive_force = k0 * u - c0 * table_vel - k0 * buf[wk + X_TABLE_DISP]
+            drive_force = (k0 * _table_drive(buf, wk, u) - c0 * table_vel
+                           - k0 * buf[wk + X_TABLE_DISP])
+            if mode_on:
+                act_rate = buf[wk + X_ACT_RATE]
+                buf[slope + X_ACT_DRIVE] = act_rate
+                buf[slope + X_ACT_RATE] = omega_a * (omega_a * (u - buf[wk + X_ACT_DRIVE])
+                                                     - 2.0 * _mode_damping(buf, drive_force)
+                                                     * act_rate)
+            else:
+                buf[slope + X_ACT_DRIVE] = 0.0
+                buf[slope + X_ACT_RATE] = 0.0
+            actuator_force = drive_force
+            drive_force += _bearing_force(buf, table_vel)
             shear_below = _storey_force(buf, wk, 0) if n_storeys > 0 else 0.0
             if slipping:
                 mu = mu_min + (mu_max - mu_min) * math.exp(-gamma * abs(sliding_vel))  # eq 24
@@ -386,6 +452,8 @@ def _advance_impl(buf, sample, drive):
     buf[ot + R_FRICTION_COEFF] = interface_force / weight
     buf[ot + R_SLIPPING] = 1.0 if slipping else 0.0
     buf[ot + R_STROKE_HITS] = buf[st + n_state + XB_STROKE_HITS]
+    buf[ot + R_ACTUATOR_FORCE] = actuator_force
+    buf[ot + R_EFFECTIVE_DRIVE] = _table_drive(buf, st, drive_right)
     for storey in range(n_storeys):
         s = st + X_STOREY0 + STOREY_STATES * storey
         r = ot + R_STOREY0 + STOREY_REPORTS * storey
@@ -446,7 +514,8 @@ class Plant:
         self.sample_rate_hz = float(sample_rate_hz)
         self.kernel = kernel
         self.n_storeys = len(system.storeys)
-        self.delay_samples, self.delay_fraction = split_delay(system.delay_s, sample_rate_hz)
+        self.delay_samples, self.delay_fraction = split_delay(
+            system.delay_s + plant.table.extra_delay_s, sample_rate_hz)
         params = pack_params(system, plant, sample_rate_hz)
         self.n_state = int(params[P_N_STATE])
         self._n_params = params.size

@@ -15,6 +15,7 @@ Layout of a config file (see ``configs/paper-sim.toml`` for a complete one)::
     [plant]       the simulated plant (nonlinear extras, noise, integration step)
     [plant.friction], [[plant.storey]]
     [plant.faults]  sensor faults the simulated plant injects (all off by default)
+    [plant.table]   table/actuator effects: mode, bearing friction, extra delay (off)
     [reference]   window, taper and padding of the reference record
     [metrics]     band of S_f
     [[simulate.case]]  controller/model pairs that `nsbc-rt simulate` runs
@@ -36,6 +37,7 @@ from nsbc_rt.config.plant import (
     FrictionConfig,
     PlantConfig,
     StoreySpring,
+    TableEffects,
     parse_plant,
 )
 from nsbc_rt.config.section import Section, band
@@ -46,8 +48,8 @@ __all__ = [
     "FAULT_CHANNELS", "FAULT_TIME_BASES", "GRAVITY_MPS2", "CaseConfig", "Config",
     "ControllerConfig", "DaemonConfig", "FaultInjection", "FrictionConfig", "MetricsConfig",
     "ModelSpec", "PhysicalModelSpec", "PlantConfig", "RealtimeConfig", "ReferenceConfig",
-    "Storey", "StoreySpring", "SystemParams", "TransferFunctionModelSpec", "load_config",
-    "parse_config",
+    "Storey", "StoreySpring", "SystemParams", "TableEffects", "TransferFunctionModelSpec",
+    "load_config", "parse_config",
 ]
 
 

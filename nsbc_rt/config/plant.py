@@ -109,6 +109,57 @@ class FaultInjection:
 
 
 @dataclass(frozen=True)
+class TableEffects:
+    """Dynamics of the real table that the linear model of eq 6-8 leaves out
+    (``[plant.table]``); all off by default.  See docs/TABLE_EFFECTS.md.
+
+    Attributes
+    ----------
+    mode_enabled
+        Put an actuator/table mode between the drive u and the table: the table
+        responds to q with ``q'' + 2 zeta_a(F) omega_a q' + omega_a^2 q =
+        omega_a^2 u`` (unit static gain), where F = k0 q - c0 v0 - k0 y0 is the
+        actuator force on the table (eq 8 with q in place of u).
+    mode_freq_hz
+        f_a = omega_a / 2 pi [Hz].
+    mode_damping_small, mode_damping_large
+        zeta_a at small and at large actuator force [-].
+    mode_force_ref_N
+        F_ref [N] of the damping law ``zeta_a(F) = zeta_s + (zeta_l - zeta_s)
+        x / (1 + x)``, ``x = (F / F_ref)^2``: halfway at |F| = F_ref.
+    bearing_friction_N
+        Coulomb friction of the table's bearings F_b [N], acting on the table as
+        ``-F_b tanh(v0 / v_b)`` (0: none).
+    bearing_smoothing_mps
+        v_b [m/s] of that smoothing (> 0).
+    extra_delay_s
+        Pure delay added to the table's tau = ``system.delay_s`` [s]; the
+        models keep their own delay, so this is a delay mismatch.
+    """
+
+    mode_enabled: bool = False
+    mode_freq_hz: float = 30.0
+    mode_damping_small: float = 0.1
+    mode_damping_large: float = 0.1
+    mode_force_ref_N: float = 1000.0
+    bearing_friction_N: float = 0.0
+    bearing_smoothing_mps: float = 1e-3
+    extra_delay_s: float = 0.0
+
+    @property
+    def enabled(self) -> bool:
+        """True if any effect is on."""
+        return (self.mode_enabled or self.bearing_friction_N > 0.0
+                or self.extra_delay_s > 0.0)
+
+    def mode_damping(self, force_N: float) -> float:
+        """zeta_a(F) of the damping law [-] (see the class docstring)."""
+        x = (force_N / self.mode_force_ref_N) ** 2
+        return self.mode_damping_small + (self.mode_damping_large
+                                          - self.mode_damping_small) * x / (1.0 + x)
+
+
+@dataclass(frozen=True)
 class PlantConfig:
     """The simulated plant: what the sim backend adds to :class:`SystemParams`.
 
@@ -130,6 +181,8 @@ class PlantConfig:
         One per storey of :class:`SystemParams`, bottom up.
     faults
         Sensor faults to inject (``[plant.faults]``); none by default.
+    table
+        Table/actuator effects (``[plant.table]``); none by default.
     """
 
     backend: str = "sim"
@@ -141,7 +194,7 @@ class PlantConfig:
     friction: FrictionConfig = field(default_factory=FrictionConfig)
     springs: tuple[StoreySpring, ...] = ()
     faults: FaultInjection = field(default_factory=FaultInjection)
-
+    table: TableEffects = field(default_factory=TableEffects)
 
 
 def parse_faults(section: Section) -> FaultInjection:
@@ -185,6 +238,35 @@ def parse_faults(section: Section) -> FaultInjection:
             and faults.spike_disp_m == 0.0):
         raise section.error("spike_at_s", "needs a non-zero spike_accel_mps2 or spike_disp_m")
     return faults
+
+
+def parse_table(section: Section, sample_rate_hz: float) -> TableEffects:
+    """``[plant.table]``: every key optional; mode details without ``mode = true``
+    are an error, so a mode cannot be configured and silently left off."""
+    nyquist = 0.5 * sample_rate_hz
+    mode_enabled = section.boolean("mode", False)
+    small = section.number("mode_damping_small", 0.1, check=lambda v: 0 < v < 10,
+                           what="> 0 and < 10")
+    table = TableEffects(
+        mode_enabled=mode_enabled,
+        mode_freq_hz=section.number("mode_freq_hz", 30.0, check=lambda v: 0 < v < nyquist,
+                                    what=f"> 0 and below the Nyquist frequency {nyquist} Hz"),
+        mode_damping_small=small,
+        mode_damping_large=section.number("mode_damping_large", small,
+                                          check=lambda v: 0 < v < 10, what="> 0 and < 10"),
+        mode_force_ref_N=section.positive("mode_force_ref_N", 1000.0),
+        bearing_friction_N=section.non_negative("bearing_friction_N", 0.0),
+        bearing_smoothing_mps=section.positive("bearing_smoothing_mps", 1e-3),
+        extra_delay_s=section.number("extra_delay_s", 0.0, check=lambda v: 0 <= v <= 1.0,
+                                     what=">= 0 and <= 1 s"),
+    )
+    section.finish()
+    if not mode_enabled:
+        for key in ("mode_freq_hz", "mode_damping_small", "mode_damping_large",
+                    "mode_force_ref_N"):
+            if key in section.data:
+                raise section.error(key, "has no effect without mode = true")
+    return table
 
 
 def parse_plant(section: Section, system: SystemParams | None,
@@ -235,6 +317,7 @@ def parse_plant(section: Section, system: SystemParams | None,
         friction=friction,
         springs=tuple(springs),
         faults=parse_faults(section.sub("faults", {})),
+        table=parse_table(section.sub("table", {}), sample_rate_hz),
     )
     section.finish()
     return plant
