@@ -33,6 +33,18 @@ def _scales(text: str) -> list[float]:
     return scales
 
 
+def _sweep_scales(text: str) -> tuple[float, float, float]:
+    try:
+        first, last, step = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--scales must be FIRST,LAST,STEP, not {text!r}") from None
+    if not (0 < first <= last and step > 0 and (last - first) / step <= 1000):
+        raise argparse.ArgumentTypeError(
+            f"--scales needs 0 < FIRST <= LAST, STEP > 0, <= 1000 steps, not {text!r}")
+    return first, last, step
+
+
 def _case(text: str) -> tuple[str, str]:
     controller, sep, model = text.partition(":")
     if not sep or controller not in ("ibc", "nsbc") or not model:
@@ -135,6 +147,17 @@ def cmd_stability(args: argparse.Namespace) -> int:
     from nsbc_rt.control.stability import analyse_config
 
     config = load_config(args.config)
+    if args.sweep:
+        from nsbc_rt.control.sweep import print_sweep, run_sweep_command
+
+        result = run_sweep_command(config, args.model, args.frf, args.scales, args.plots)
+        if args.json:
+            print(json.dumps(result))
+        else:
+            print_sweep(result, sys.stdout)
+        return 0
+    if args.frf or args.scales:
+        raise ConfigError("--frf and --scales go with --sweep")
     names = args.model or list(config.models)
     for name in names:
         config.model(name)
@@ -332,6 +355,14 @@ def build_parser() -> argparse.ArgumentParser:
     stab.add_argument("--model", action="append", help="model name (repeatable; default all)")
     stab.add_argument("--json", action="store_true", help="one JSON object per model")
     stab.add_argument("--plots", metavar="DIR", help="write a PNG like Figure 11")
+    stab.add_argument("--sweep", action="store_true",
+                      help="scale the table's c0, k0 of one physical model (--model, default "
+                      "the first) and recommend the smallest factor with the [preflight] "
+                      "margins")
+    stab.add_argument("--frf", metavar="NPZ", help="with --sweep: the plant is this measured "
+                      "FRF (default: the [preflight] plant)")
+    stab.add_argument("--scales", type=_sweep_scales, metavar="FIRST,LAST,STEP",
+                      help="with --sweep: factors (default: [preflight] sweep_scales)")
     stab.set_defaults(func=cmd_stability)
 
     dmn = sub.add_parser("daemon", help="run the service (hard loop, telemetry, logger)",

@@ -6,6 +6,7 @@
   vs sliding velocity, (e) storey shear vs inter-storey drift.
 * :func:`plot_stability`: Figure 11, (a) Nyquist curves of the open loop of
   eq 19 and (b) |G_e/r| of eq 18.
+* :func:`plot_sweep_margins`: gain/phase margins of a table-scale sweep.
 
 Outside the real-time world: these run after a test or an analysis.
 """
@@ -294,3 +295,35 @@ def plot_log(run: dict, out_dir: str | Path) -> list[Path]:
     fig.suptitle(f"run {run['run_id']}: {str(manifest.get('controller', '')).upper()} with "
                  f"{(manifest.get('model') or {}).get('name', '?')}")
     return [_save(fig, Path(out_dir) / f"run_{int(run['run_id']):06d}.png")]
+
+
+def plot_sweep_margins(sweep, out_path: str | Path) -> Path:
+    """Gain and phase margins of a ``stability --sweep`` against the table-scale factor.
+
+    ``sweep`` is a :class:`~nsbc_rt.control.sweep.SweepResult`; the minimums are
+    dashed, the recommended factor marked.  Returns ``out_path``.
+    """
+    factors = np.array([p.factor for p in sweep.points])
+
+    def values(attr: str) -> np.ndarray:
+        out = [getattr(p.result, attr) for p in sweep.points]
+        return np.array([np.nan if v is None else v for v in out], dtype=float)
+
+    fig, (ax_g, ax_p) = plt.subplots(2, 1, figsize=(7.0, 6.0), sharex=True,
+                                     layout="constrained")
+    for ax, attr, minimum, unit in ((ax_g, "gain_margin_db", sweep.min_gain_margin_db, "dB"),
+                                    (ax_p, "phase_margin_deg", sweep.min_phase_margin_deg,
+                                     "deg")):
+        ax.plot(factors, values(attr), "o-", ms=3, lw=1.0, color="tab:blue")
+        ax.axhline(minimum, color="tab:red", ls="--", lw=1.0, label=f"minimum {minimum:g} {unit}")
+        best = sweep.recommended
+        if best is not None:
+            ax.axvline(best.factor, color="tab:green", lw=1.0,
+                       label=f"recommended x{best.factor:g}")
+        ax.set_ylabel(f"{attr.split('_')[0]} margin [{unit}]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize="small")
+    ax_p.set_xlabel("factor on the table's c0 and k0 [-]")
+    ax_g.set_title(f"{sweep.model} against {sweep.plant} (no crossing: not drawn)", loc="left",
+                   fontsize="medium")
+    return _save(fig, Path(out_path))

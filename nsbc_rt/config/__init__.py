@@ -18,6 +18,7 @@ Layout of a config file (see ``configs/paper-sim.toml`` for a complete one)::
     [plant.table]   table/actuator effects: mode, bearing friction, extra delay (off)
     [reference]   window, taper and padding of the reference record
     [metrics]     band of S_f
+    [preflight]   minimum stability margins checked at arm and by stability --sweep
     [[simulate.case]]  controller/model pairs that `nsbc-rt simulate` runs
 """
 
@@ -40,6 +41,7 @@ from nsbc_rt.config.plant import (
     TableEffects,
     parse_plant,
 )
+from nsbc_rt.config.preflight import PREFLIGHT_PLANTS, PreflightConfig, parse_preflight
 from nsbc_rt.config.section import Section, band
 from nsbc_rt.config.service import DaemonConfig, RealtimeConfig, parse_daemon, parse_realtime
 from nsbc_rt.errors import ConfigError
@@ -47,7 +49,8 @@ from nsbc_rt.errors import ConfigError
 __all__ = [
     "FAULT_CHANNELS", "FAULT_TIME_BASES", "GRAVITY_MPS2", "CaseConfig", "Config",
     "ControllerConfig", "DaemonConfig", "FaultInjection", "FrictionConfig", "MetricsConfig",
-    "ModelSpec", "PhysicalModelSpec", "PlantConfig", "RealtimeConfig", "ReferenceConfig",
+    "ModelSpec", "PREFLIGHT_PLANTS", "PhysicalModelSpec", "PlantConfig", "PreflightConfig",
+    "RealtimeConfig", "ReferenceConfig",
     "Storey", "StoreySpring", "SystemParams", "TableEffects", "TransferFunctionModelSpec",
     "load_config", "parse_config",
 ]
@@ -182,6 +185,7 @@ class Config:
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     safety: Any = None
+    preflight: PreflightConfig = field(default_factory=PreflightConfig)
 
     def model(self, name: str) -> ModelSpec:
         """The model called ``name``; a :class:`ConfigError` if there is none."""
@@ -315,6 +319,7 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
     from nsbc_rt.rt.supervisor import limits_from_mapping
 
     safety = limits_from_mapping(top.raw("safety", {}), path, "safety")
+    preflight = parse_preflight(top.sub("preflight", {}))
 
     sim = top.sub("simulate", {})
     cases = []
@@ -345,6 +350,7 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
         realtime=realtime,
         daemon=daemon,
         safety=safety,
+        preflight=preflight,
     )
 
 

@@ -129,6 +129,7 @@ class Daemon:
         self.run_counter = 0
         self.loaded: dict | None = None
         self.last_run: dict | None = None
+        self.preflight_verdicts: dict = {}     # model name -> PreflightVerdict
         self.stopping = threading.Event()
 
     # ------------------------------------------------------------------ processes
@@ -276,9 +277,29 @@ class Daemon:
             return self._load(payload)
         if name == "start":
             return self._start()
+        if name == "arm":
+            self._preflight()
         command = {"arm": Command.ARM, "disarm": Command.DISARM, "unload": Command.UNLOAD,
                    "stop": Command.STOP, "abort": Command.ABORT, "clear": Command.CLEAR}[name]
         return {"message": self._send(command)}
+
+    def _preflight(self) -> None:
+        """Refuse to arm NSBC with a model below the ``[preflight]`` margins (eq 19).
+
+        The verdict per model is cached: config and FRF do not change while the
+        daemon runs.  Raises PayloadError with the margins and the suggested scale.
+        """
+        loaded = self.loaded
+        if not loaded or loaded["controller"] != "nsbc" or not self.config.preflight.enabled:
+            return
+        from nsbc_rt.control.sweep import preflight_check
+
+        cache = self.preflight_verdicts
+        model = loaded["model"]
+        if model not in cache:
+            cache[model] = preflight_check(self.config, model)   # ModelError: refused
+        if not cache[model].ok:
+            raise PayloadError(f"pre-flight: {cache[model].message}")
 
     def _load(self, payload: bytes) -> dict:
         arrays, metadata = decode_load_payload(payload, self.config.sample_rate_hz)

@@ -1,0 +1,413 @@
+"""Linear-model design by a margin sweep, and the daemon's pre-flight check (paper Sec. 3.3).
+
+Design time only.  The paper makes NSBC robust by scaling the table's damping and
+stiffness in the linear model (Linear Model 1.5: c0 and k0 x 1.5) and judges the
+choice by the Nyquist curve of eq 19.  Here that choice is a search: for each
+factor s of a sweep, the model ``{m0, s c0, s k0, m1, m2, c2, k2}`` (eq 26) is
+analysed by :func:`nsbc_rt.control.stability.analyse` against
+
+* the slip-state table of eq 27 (the paper's analysis), or
+* a measured frequency response of the table (best the smallest-amplitude one,
+  which shows what the linear fit leaves out, such as a lightly damped mode):
+  the plant is then the FRF itself, drive -> acceleration ``-(2 pi f)^2 H``
+  with its delay, and the margins are computed on the FRF's frequency grid.
+
+The recommendation is the smallest factor whose loop is stable with gain and
+phase margins at or above the ``[preflight]`` minimums (a loop without a
+crossing has an infinite margin).  The daemon refuses to arm NSBC with a model
+below the minimum (:func:`preflight_check`).
+
+FRF files are NPZ archives with ``freq_hz`` [Hz], ``frf_real``, ``frf_imag``
+(table displacement over drive [m/m]), ``coherence`` [-] and the scalars
+``amplitude_mm`` (drive amplitude of the test [mm]) and ``sample_rate_hz``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+import zipfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nsbc_rt.config import Config, PhysicalModelSpec
+from nsbc_rt.control.stability import StabilityResult, analyse
+from nsbc_rt.errors import ModelError
+
+#: arrays and scalars an FRF file must hold
+FRF_KEYS = ("freq_hz", "frf_real", "frf_imag", "coherence", "amplitude_mm", "sample_rate_hz")
+#: base grid of the bare-table analysis in a sweep [Hz] (refined by ``analyse``)
+SWEEP_GRID_HZ = np.geomspace(1e-3, 1e3, 4001)
+
+
+# --------------------------------------------------------------------------- FRF files
+@dataclass(frozen=True, eq=False)
+class MeasuredFrf:
+    """A measured table FRF (H1 estimate of table displacement over drive).
+
+    Attributes
+    ----------
+    freq_hz
+        Frequencies [Hz], positive and increasing.
+    displacement
+        H(j 2 pi f) = y0 / u [m/m], the plant's delay included.
+    coherence
+        Magnitude-squared coherence [-].
+    amplitude_mm
+        Drive amplitude of the identification test [mm].
+    sample_rate_hz
+        Sample rate of the test [Hz].
+    path
+        File it was read from.
+    """
+
+    freq_hz: np.ndarray
+    displacement: np.ndarray
+    coherence: np.ndarray
+    amplitude_mm: float
+    sample_rate_hz: float
+    path: str = ""
+
+    @property
+    def label(self) -> str:
+        """Plant description for reports."""
+        return f"measured FRF ({self.amplitude_mm:g} mm, {Path(self.path).name or 'memory'})"
+
+    def plant_g0a(self, min_coherence: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(freq [Hz], drive -> acceleration ``-(2 pi f)^2 H``) at the coherent points.
+
+        Raises
+        ------
+        ModelError
+            If fewer than 2 points have a coherence >= ``min_coherence``.
+        """
+        keep = self.coherence >= min_coherence
+        if np.count_nonzero(keep) < 2:
+            raise ModelError(f"FRF {self.path}: fewer than 2 points with coherence >= "
+                             f"{min_coherence}")
+        freq = self.freq_hz[keep]
+        return freq, -(2 * np.pi * freq) ** 2 * self.displacement[keep]
+
+
+def read_frf(path: str | Path) -> MeasuredFrf:
+    """Read an FRF NPZ file (see the module docstring for its arrays).
+
+    Frequencies at or below 0 Hz are dropped (the DC bin of a Welch estimate).
+
+    Raises
+    ------
+    ModelError
+        If the file is missing, not an NPZ, lacks an array, or holds arrays of
+        unequal length, non-finite values or non-increasing frequencies.
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [key for key in FRF_KEYS if key not in data.files]
+            if missing:
+                raise ModelError(f"FRF {path}: missing {', '.join(missing)}")
+            arrays = {key: np.asarray(data[key], dtype=float) for key in FRF_KEYS}
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        if isinstance(exc, ModelError):
+            raise
+        raise ModelError(f"FRF {path}: cannot read ({exc})") from exc
+    freq = arrays["freq_hz"].ravel()
+    frf = arrays["frf_real"].ravel() + 1j * arrays["frf_imag"].ravel()
+    coherence = arrays["coherence"].ravel()
+    if not freq.size == frf.size == coherence.size:
+        raise ModelError(f"FRF {path}: freq_hz, frf_real, frf_imag and coherence must have "
+                         "equal lengths")
+    if not (np.all(np.isfinite(freq)) and np.all(np.isfinite(frf))):
+        raise ModelError(f"FRF {path}: non-finite values")
+    keep = freq > 0
+    freq, frf, coherence = freq[keep], frf[keep], coherence[keep]
+    if freq.size < 2 or np.any(np.diff(freq) <= 0):
+        raise ModelError(f"FRF {path}: needs >= 2 positive, increasing frequencies")
+    return MeasuredFrf(freq, frf, np.nan_to_num(coherence), float(arrays["amplitude_mm"]),
+                       float(arrays["sample_rate_hz"]), str(path))
+
+
+def write_frf(path: str | Path, freq_hz: np.ndarray, displacement: np.ndarray,
+              coherence: np.ndarray, amplitude_mm: float, sample_rate_hz: float) -> Path:
+    """Write an FRF in the NPZ format :func:`read_frf` reads."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("wb") as stream:
+        np.savez(stream, freq_hz=np.asarray(freq_hz, float),
+                 frf_real=np.real(displacement), frf_imag=np.imag(displacement),
+                 coherence=np.asarray(coherence, float), amplitude_mm=float(amplitude_mm),
+                 sample_rate_hz=float(sample_rate_hz))
+    return path
+
+
+# --------------------------------------------------------------------------- margins
+def margins_ok(result: StabilityResult, min_gain_margin_db: float,
+               min_phase_margin_deg: float) -> bool:
+    """Stable, and both margins at or above their minimums (no crossing: infinite)."""
+    gm = math.inf if result.gain_margin_db is None else result.gain_margin_db
+    pm = math.inf if result.phase_margin_deg is None else result.phase_margin_deg
+    return bool(result.stable and gm >= min_gain_margin_db and pm >= min_phase_margin_deg)
+
+
+def scaled_spec(spec: PhysicalModelSpec, factor: float) -> PhysicalModelSpec:
+    """``spec`` with the table's c0 and k0 scales multiplied by ``factor`` (eq 26)."""
+    return dataclasses.replace(spec, name=f"{spec.name} x{factor:g}",
+                               damping_scale=spec.damping_scale * factor,
+                               stiffness_scale=spec.stiffness_scale * factor)
+
+
+def analyse_against(config: Config, spec, frf: MeasuredFrf | None = None,
+                    min_coherence: float = 0.0) -> StabilityResult:
+    """Nyquist analysis of eq 19 for ``spec`` against the bare table or ``frf``.
+
+    Raises
+    ------
+    ModelError
+        If the model cannot be inverted, or the FRF does not reach where the
+        band-pass makes the open loop small (|OL| > 0.5 at its ends).
+    """
+    ctrl = config.controller
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            if frf is None:
+                return analyse(spec, config.system, ctrl.filter_band_hz, ctrl.filter_order,
+                               ctrl.error_feedback_gain, freq_hz=SWEEP_GRID_HZ)
+            result = analyse(spec, None, ctrl.filter_band_hz, ctrl.filter_order,
+                             ctrl.error_feedback_gain,
+                             plant_frf=frf.plant_g0a(min_coherence))
+            return dataclasses.replace(result, plant=frf.label)
+    except ModelError:
+        raise
+    except ValueError as exc:
+        raise ModelError(f"model {spec.name!r}: {exc}") from exc
+
+
+@dataclass(frozen=True, eq=False)
+class SweepPoint:
+    """One factor of a sweep: the scaled model's analysis and its verdict."""
+
+    factor: float
+    damping_scale: float
+    stiffness_scale: float
+    result: StabilityResult
+    passes: bool
+
+    def summary(self) -> dict:
+        """JSON-serialisable: factor, scales, margins, crossovers, stable, passes."""
+        full = self.result.summary()
+        return {"factor": self.factor, "damping_scale": self.damping_scale,
+                "stiffness_scale": self.stiffness_scale,
+                **{key: full[key] for key in ("gain_margin_db", "phase_margin_deg",
+                                              "phase_crossover_hz", "gain_crossover_hz",
+                                              "encirclements", "stable")},
+                "passes": self.passes}
+
+
+@dataclass(frozen=True, eq=False)
+class SweepResult:
+    """A sweep over table scales of one physical model."""
+
+    model: str
+    plant: str
+    min_gain_margin_db: float
+    min_phase_margin_deg: float
+    points: tuple[SweepPoint, ...]
+
+    @property
+    def recommended(self) -> SweepPoint | None:
+        """The smallest factor that passes (None if none does)."""
+        passing = [p for p in self.points if p.passes]
+        return min(passing, key=lambda p: p.factor) if passing else None
+
+    def summary(self) -> dict:
+        """JSON-serialisable summary with every point and the recommendation."""
+        best = self.recommended
+        return {"model": self.model, "plant": self.plant,
+                "min_gain_margin_db": self.min_gain_margin_db,
+                "min_phase_margin_deg": self.min_phase_margin_deg,
+                "recommended_factor": None if best is None else best.factor,
+                "recommended_damping_scale": None if best is None else best.damping_scale,
+                "recommended_stiffness_scale": None if best is None else best.stiffness_scale,
+                "points": [p.summary() for p in self.points]}
+
+
+def _physical(config: Config, model_name: str) -> PhysicalModelSpec:
+    spec = config.model(model_name)
+    if not isinstance(spec, PhysicalModelSpec):
+        raise ModelError(f"model {model_name!r} is a transfer function: the sweep scales the "
+                         "table's c0 and k0 of a physical model (kind = \"physical\")")
+    return spec
+
+
+def configured_frf(config: Config) -> MeasuredFrf | None:
+    """The ``[preflight]`` FRF (None for the bare table)."""
+    pre = config.preflight
+    if pre.plant != "frf":
+        return None
+    return read_frf(pre.frf_path(config.path))
+
+
+def sweep(config: Config, model_name: str, factors: Sequence[float] | None = None,
+          frf: MeasuredFrf | None = None, *, use_configured_plant: bool = True,
+          min_gain_margin_db: float | None = None,
+          min_phase_margin_deg: float | None = None) -> SweepResult:
+    """Analyse ``model_name`` with its table c0, k0 scaled by each factor.
+
+    Parameters
+    ----------
+    config
+        Config with the model, controller and ``[preflight]`` defaults.
+    model_name
+        A physical model of ``config``.
+    factors
+        Factors on the model's c0 and k0 scales [-]; default ``[preflight]
+        sweep_scales``.
+    frf
+        Plant FRF; default the ``[preflight]`` plant when ``use_configured_plant``
+        (else the bare table of eq 27).
+    min_gain_margin_db, min_phase_margin_deg
+        Override the ``[preflight]`` minimums.
+
+    Raises
+    ------
+    ModelError
+        For a transfer-function model, an unreadable FRF or a failed analysis.
+    """
+    pre = config.preflight
+    spec = _physical(config, model_name)
+    if frf is None and use_configured_plant:
+        frf = configured_frf(config)
+    min_gm = pre.min_gain_margin_db if min_gain_margin_db is None else min_gain_margin_db
+    min_pm = pre.min_phase_margin_deg if min_phase_margin_deg is None else min_phase_margin_deg
+    points = []
+    for factor in (pre.scales() if factors is None else factors):
+        scaled = scaled_spec(spec, float(factor))
+        result = analyse_against(config, scaled, frf, pre.min_coherence)
+        points.append(SweepPoint(float(factor), scaled.damping_scale, scaled.stiffness_scale,
+                                 result, margins_ok(result, min_gm, min_pm)))
+    plant = points[0].result.plant if points else ("bare table (eq 27)" if frf is None
+                                                   else frf.label)
+    return SweepResult(model_name, plant, float(min_gm), float(min_pm), tuple(points))
+
+
+# --------------------------------------------------------------------------- pre-flight
+@dataclass(frozen=True)
+class PreflightVerdict:
+    """Outcome of the arm-time check: ``ok`` and a one-line ``message``."""
+
+    ok: bool
+    message: str
+    details: dict
+
+
+def _fmt(value: float | None, unit: str) -> str:
+    return "none (no crossing)" if value is None else f"{value:.2f} {unit}"
+
+
+def preflight_check(config: Config, model_name: str) -> PreflightVerdict:
+    """Margins of NSBC with ``model_name`` against the ``[preflight]`` plant.
+
+    Below a minimum, the message names the margins, the minimums, the plant and
+    the smallest factor of the sweep that passes (if the model is physical).
+
+    Raises
+    ------
+    ModelError
+        If the analysis cannot be made (unreadable FRF, non-invertible model).
+    """
+    pre = config.preflight
+    frf = configured_frf(config)
+    spec = config.model(model_name)
+    result = analyse_against(config, spec, frf, pre.min_coherence)
+    details = {"model": model_name, "plant": result.plant,
+               "gain_margin_db": result.gain_margin_db,
+               "phase_margin_deg": result.phase_margin_deg, "stable": result.stable,
+               "min_gain_margin_db": pre.min_gain_margin_db,
+               "min_phase_margin_deg": pre.min_phase_margin_deg}
+    numbers = (f"gain margin {_fmt(result.gain_margin_db, 'dB')} (min "
+               f"{pre.min_gain_margin_db:g} dB), phase margin "
+               f"{_fmt(result.phase_margin_deg, 'deg')} (min {pre.min_phase_margin_deg:g} deg)"
+               f"{'' if result.stable else ', closed loop UNSTABLE'} against {result.plant}")
+    if margins_ok(result, pre.min_gain_margin_db, pre.min_phase_margin_deg):
+        return PreflightVerdict(True, f"model {model_name!r}: {numbers}", details)
+    if isinstance(spec, PhysicalModelSpec):
+        best = sweep(config, model_name, frf=frf).recommended
+        if best is None:
+            first, last, _ = pre.sweep_scales
+            advice = f"no table scale in {first:g}..{last:g} x c0, k0 reaches the minimum"
+        else:
+            details["suggested_factor"] = best.factor
+            advice = (f"suggested: table damping/stiffness x{best.factor:g} (damping_scale = "
+                      f"{best.damping_scale:g}, stiffness_scale = {best.stiffness_scale:g}: "
+                      f"gain margin {_fmt(best.result.gain_margin_db, 'dB')}, phase margin "
+                      f"{_fmt(best.result.phase_margin_deg, 'deg')})")
+    else:
+        advice = "no scale suggested for a transfer-function model"
+    return PreflightVerdict(False, f"model {model_name!r} below the pre-flight margins: "
+                                   f"{numbers}; {advice}", details)
+
+
+# --------------------------------------------------------------------------- CLI
+def run_sweep_command(config: Config, model_names: Sequence[str] | None, frf_path: str | None,
+                      scales: tuple[float, float, float] | None, plots_dir: str | None
+                      ) -> dict:
+    """``nsbc-rt stability --sweep``: the sweep's JSON summary (plots written if asked).
+
+    The model is the first of ``model_names`` or the config's first physical
+    model; ``frf_path`` overrides the ``[preflight]`` plant.
+    """
+    if model_names:
+        if len(model_names) > 1:
+            raise ModelError("--sweep takes one --model")
+        name = model_names[0]
+    else:
+        physical = [n for n, s in config.models.items() if isinstance(s, PhysicalModelSpec)]
+        if not physical:
+            raise ModelError(f"{config.path}: no physical model to sweep")
+        name = physical[0]
+    frf = read_frf(frf_path) if frf_path else None
+    factors = None
+    if scales is not None:
+        factors = dataclasses.replace(config.preflight, sweep_scales=scales).scales()
+    result = sweep(config, name, factors, frf)
+    summary = result.summary()
+    if plots_dir:
+        from nsbc_rt.plots import plot_stability, plot_sweep_margins
+
+        out = Path(plots_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        shown = {0, len(result.points) - 1}
+        best = result.recommended
+        if best is not None:
+            shown.add(result.points.index(best))
+        curves = [result.points[i].result for i in sorted(shown)]
+        summary["plots"] = [str(plot_stability(curves, out / "sweep_nyquist.png")),
+                            str(plot_sweep_margins(result, out / "sweep_margins.png"))]
+    return summary
+
+
+def print_sweep(summary: dict, stream) -> None:
+    """The sweep as a text table and a recommendation line."""
+    def fmt(value, unit):
+        return "none" if value is None else f"{value:.2f} {unit}"
+
+    print(f"{summary['model']} against {summary['plant']}: minimum gain margin "
+          f"{summary['min_gain_margin_db']:g} dB, phase margin "
+          f"{summary['min_phase_margin_deg']:g} deg", file=stream)
+    print(f"{'factor':>7} {'gain margin':>12} {'at Hz':>7} {'phase margin':>13} {'stable':>7} "
+          f"{'passes':>7}", file=stream)
+    for p in summary["points"]:
+        at = "" if p["phase_crossover_hz"] is None else f"{p['phase_crossover_hz']:.1f}"
+        print(f"{p['factor']:>7.3g} {fmt(p['gain_margin_db'], 'dB'):>12} {at:>7} "
+              f"{fmt(p['phase_margin_deg'], 'deg'):>13} {str(p['stable']).lower():>7} "
+              f"{str(p['passes']).lower():>7}", file=stream)
+    factor = summary["recommended_factor"]
+    print("recommended: " + ("none in the range" if factor is None else
+                             f"table c0, k0 x{factor:g} (damping_scale = "
+                             f"{summary['recommended_damping_scale']:g}, stiffness_scale = "
+                             f"{summary['recommended_stiffness_scale']:g})"), file=stream)
