@@ -327,7 +327,8 @@ def test_hard_loop_catches_sensor_faults_at_the_planned_run_sample(tmp_path, fau
     assert flag in event["faults"] and event["trip_sample"] == trip_sample, event
     assert rows["fault_flags"][trip_sample] != 0
     assert np.count_nonzero(rows["fault_flags"][:trip_sample]) == 0
-    assert events[-1]["type"] == "state" and events[-1]["state"] == "FAULT"
+    # the final state is emitted just before run_end (main 2621b89)
+    assert [e for e in events if e["type"] == "state"][-1]["state"] == "FAULT"
     assert rows["drive"][-1] == 0.0 and np.all(np.isfinite(rows["drive"]))
 
 

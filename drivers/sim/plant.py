@@ -44,8 +44,6 @@ from drivers.base import (
 from drivers.sim.layout import (
     NOISE_ROWS,
     P_ACCEL_NOISE,
-    P_BEARING_FRICTION,
-    P_BEARING_VEL,
     P_DELAY_SAMPLES,
     P_DISP_NOISE,
     P_EPS_V,
@@ -55,10 +53,7 @@ from drivers.sim.layout import (
     P_H_LATE,
     P_HIST_LEN,
     P_MODE_ENABLED,
-    P_MODE_FORCE_REF,
     P_MODE_OMEGA,
-    P_MODE_ZETA_LARGE,
-    P_MODE_ZETA_SMALL,
     P_MU_MAX,
     P_MU_MIN,
     P_N_STATE,
@@ -126,6 +121,7 @@ from drivers.sim.layout import (
     report_size,
     split_delay,
 )
+from drivers.sim.table_effects import bearing_force, mode_damping, table_drive
 from nsbc_rt.config import PlantConfig, SystemParams
 from nsbc_rt.errors import ConfigError
 
@@ -217,41 +213,6 @@ def _end_stop(buf, st, n_state):
     return True
 
 
-@register_jitable
-def _table_drive(buf, x_off, u):
-    """The drive the table responds to [m]: q of the actuator mode, or u without it.
-
-    Real-time: pure arithmetic.
-    """
-    if buf[P_MODE_ENABLED] != 0.0:
-        return buf[x_off + X_ACT_DRIVE]
-    return u
-
-
-@register_jitable
-def _bearing_force(buf, table_vel):
-    """-F_b tanh(v0 / v_b): smoothed Coulomb friction of the bearings [N].
-
-    Real-time: pure arithmetic.
-    """
-    friction = buf[P_BEARING_FRICTION]
-    if friction == 0.0:
-        return 0.0
-    return -friction * math.tanh(table_vel / buf[P_BEARING_VEL])
-
-
-@register_jitable
-def _mode_damping(buf, force):
-    """zeta_a(F) = zeta_s + (zeta_l - zeta_s) x / (1 + x), x = (F / F_ref)^2 [-].
-
-    Real-time: pure arithmetic.
-    """
-    x = force / buf[P_MODE_FORCE_REF]
-    x = x * x
-    return buf[P_MODE_ZETA_SMALL] + (buf[P_MODE_ZETA_LARGE] - buf[P_MODE_ZETA_SMALL]) * x / (
-        1.0 + x)
-
-
 def _advance_impl(buf, sample, drive):
     """Store u[sample] = ``drive`` [m], integrate to (sample + 1) T, fill the report.
 
@@ -331,9 +292,9 @@ def _advance_impl(buf, sample, drive):
             direction = 1.0 if buf[st + X_SLIDING_VEL] > 0.0 else -1.0
         else:
             base_shear = _storey_force(buf, st, 0) if n_storeys > 0 else 0.0
-            stuck_accel = (k0 * _table_drive(buf, st, u) - c0 * buf[st + X_TABLE_VEL]
+            stuck_accel = (k0 * table_drive(buf, st, u) - c0 * buf[st + X_TABLE_VEL]
                            - k0 * buf[st + X_TABLE_DISP] + base_shear
-                           + _bearing_force(buf, buf[st + X_TABLE_VEL])) / stick_mass
+                           + bearing_force(buf, buf[st + X_TABLE_VEL])) / stick_mass
             stuck_force = sliding_mass * stuck_accel - base_shear     # F_ex
             if abs(stuck_force) < static_friction:
                 slipping = False
@@ -353,19 +314,19 @@ def _advance_impl(buf, sample, drive):
             # derivative at the stage state into the slope section
             table_vel = buf[wk + X_TABLE_VEL]
             sliding_vel = buf[wk + X_SLIDING_VEL]
-            drive_force = (k0 * _table_drive(buf, wk, u) - c0 * table_vel
+            drive_force = (k0 * table_drive(buf, wk, u) - c0 * table_vel
                            - k0 * buf[wk + X_TABLE_DISP])
             if mode_on:
                 act_rate = buf[wk + X_ACT_RATE]
                 buf[slope + X_ACT_DRIVE] = act_rate
                 buf[slope + X_ACT_RATE] = omega_a * (omega_a * (u - buf[wk + X_ACT_DRIVE])
-                                                     - 2.0 * _mode_damping(buf, drive_force)
+                                                     - 2.0 * mode_damping(buf, drive_force)
                                                      * act_rate)
             else:
                 buf[slope + X_ACT_DRIVE] = 0.0
                 buf[slope + X_ACT_RATE] = 0.0
             actuator_force = drive_force
-            drive_force += _bearing_force(buf, table_vel)
+            drive_force += bearing_force(buf, table_vel)
             shear_below = _storey_force(buf, wk, 0) if n_storeys > 0 else 0.0
             if slipping:
                 mu = mu_min + (mu_max - mu_min) * math.exp(-gamma * abs(sliding_vel))  # eq 24
@@ -453,7 +414,7 @@ def _advance_impl(buf, sample, drive):
     buf[ot + R_SLIPPING] = 1.0 if slipping else 0.0
     buf[ot + R_STROKE_HITS] = buf[st + n_state + XB_STROKE_HITS]
     buf[ot + R_ACTUATOR_FORCE] = actuator_force
-    buf[ot + R_EFFECTIVE_DRIVE] = _table_drive(buf, st, drive_right)
+    buf[ot + R_EFFECTIVE_DRIVE] = table_drive(buf, st, drive_right)
     for storey in range(n_storeys):
         s = st + X_STOREY0 + STOREY_STATES * storey
         r = ot + R_STOREY0 + STOREY_REPORTS * storey
