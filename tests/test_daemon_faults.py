@@ -282,6 +282,9 @@ UNSTABLE_MODEL = """
 kind = "physical"
 table_scale = 0.2
 delay_s = 0.004
+
+[preflight]                   # off: arm must accept the model so the detector can be tested
+enabled = false               # (with it on, arm refuses UNSTABLE: tests/test_preflight.py)
 """
 #: just below the drive's peak on the synthetic record at scale 1 (about 0.135 m), just
 #: above its reference displacement (0.1303 m): the load check passes, the drive trips
