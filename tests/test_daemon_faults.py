@@ -320,8 +320,10 @@ def test_unstable_linear_model_is_caught_before_the_table_moves(limits_daemon):
     # caught from sigma's growth, while the reference is still (nearly) at rest and
     # long before the stroke: the drive and the table moved by millimetres
     assert event["trip_sample"] < 1.0 * config.sample_rate_hz, event
-    assert np.max(np.abs(run["drive"])) < 0.02
-    assert np.max(np.abs(run["table_disp"])) < 0.01
+    peaks = {"drive_m": float(np.max(np.abs(run["drive"]))),
+             "table_disp_m": float(np.max(np.abs(run["table_disp"]))),
+             "overruns": float(run["overruns"][-1])}
+    assert peaks["drive_m"] < 0.02 and peaks["table_disp_m"] < 0.01, (peaks, event)
     limits_daemon.clear_to_idle()
 
 
