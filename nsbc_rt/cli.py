@@ -33,6 +33,18 @@ def _scales(text: str) -> list[float]:
     return scales
 
 
+def _sweep_scales(text: str) -> tuple[float, float, float]:
+    try:
+        first, last, step = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--scales must be FIRST,LAST,STEP, not {text!r}") from None
+    if not (0 < first <= last and step > 0 and (last - first) / step <= 1000):
+        raise argparse.ArgumentTypeError(
+            f"--scales needs 0 < FIRST <= LAST, STEP > 0, <= 1000 steps, not {text!r}")
+    return first, last, step
+
+
 def _case(text: str) -> tuple[str, str]:
     controller, sep, model = text.partition(":")
     if not sep or controller not in ("ibc", "nsbc") or not model:
@@ -42,12 +54,9 @@ def _case(text: str) -> tuple[str, str]:
 
 
 def _load_record(args: argparse.Namespace):
-    from nsbc_rt.records import read_record
-    from nsbc_rt.records.synthetic import synthetic_record
+    from nsbc_rt.records.commands import load_record
 
-    if args.record is None:
-        return synthetic_record()
-    return read_record(args.record, format=args.format)
+    return load_record(args)
 
 
 def _run_case(job: tuple) -> dict:
@@ -95,6 +104,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     for _, model in cases:
         build_model(config.model(model))  # fail early: unknown or non-invertible model
+    from nsbc_rt.records.commands import check_table, reference_config
+
     record = _load_record(args)
     plots_dir = None
     if args.plots:
@@ -102,7 +113,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         plots_dir.mkdir(parents=True, exist_ok=True)
     jobs = []
     for scale in args.scale:
-        reference = prepare_reference(record, config.sample_rate_hz, scale, config.reference)
+        reference = prepare_reference(record, config.sample_rate_hz, scale,
+                                      reference_config(args, config))
+        check_table(reference, config, args.record)
         for controller, model in cases:
             jobs.append((config.path, reference, controller, model, plots_dir, args.kernel))
     workers = max(1, min(args.jobs or (os.cpu_count() or 1), len(jobs)))
@@ -135,6 +148,17 @@ def cmd_stability(args: argparse.Namespace) -> int:
     from nsbc_rt.control.stability import analyse_config
 
     config = load_config(args.config)
+    if args.sweep:
+        from nsbc_rt.control.sweep import print_sweep, run_sweep_command
+
+        result = run_sweep_command(config, args.model, args.frf, args.scales, args.plots)
+        if args.json:
+            print(json.dumps(result))
+        else:
+            print_sweep(result, sys.stdout)
+        return 0
+    if args.frf or args.scales:
+        raise ConfigError("--frf and --scales go with --sweep")
     names = args.model or list(config.models)
     for name in names:
         config.model(name)
@@ -180,6 +204,7 @@ def _load_payload(args: argparse.Namespace, config) -> bytes:
     import numpy as np
 
     from nsbc_rt.control.models import build_model
+    from nsbc_rt.records.commands import check_table, reference_config
     from nsbc_rt.records.prepare import prepare_reference
 
     controller, model = _default_case(config)
@@ -187,7 +212,9 @@ def _load_payload(args: argparse.Namespace, config) -> bytes:
     model = args.model or model
     build_model(config.model(model))
     record = _load_record(args)
-    reference = prepare_reference(record, config.sample_rate_hz, args.scale, config.reference)
+    reference = prepare_reference(record, config.sample_rate_hz, args.scale,
+                                  reference_config(args, config))
+    check_table(reference, config, args.record)
     metadata = {
         "controller": controller, "model": model, "scale": args.scale,
         "sample_rate_hz": config.sample_rate_hz,
@@ -201,11 +228,11 @@ def _load_payload(args: argparse.Namespace, config) -> bytes:
     return buffer.getvalue()
 
 
-def _client(args: argparse.Namespace):
+def _client(args: argparse.Namespace, config=None):
     from nsbc_rt.config import load_config
     from nsbc_rt.service.client import DaemonClient
 
-    config = load_config(args.config)
+    config = load_config(args.config) if config is None else config
     return config, DaemonClient(config.daemon, wait_s=getattr(args, "wait", 0.0))
 
 
@@ -232,9 +259,13 @@ def cmd_canbus(args: argparse.Namespace) -> int:
 
 def cmd_command(args: argparse.Namespace) -> int:
     """``load``, ``arm``, ``start``, ``stop``, ``abort``, ``clear``, ``status``..."""
-    config, client = _client(args)
+    from nsbc_rt.config import load_config
+
+    config = load_config(args.config)
+    # the record is read, prepared and checked before the daemon is contacted
+    payload = _load_payload(args, config) if args.command == "load" else b""
+    config, client = _client(args, config)
     with client:
-        payload = _load_payload(args, config) if args.command == "load" else b""
         reply = client.request(args.command, payload)
     if getattr(args, "json", False):
         print(json.dumps(reply))
@@ -251,11 +282,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from nsbc_rt.config import load_config
     from nsbc_rt.service.report import find_run_logs, report_run, wait_for_log
 
-    config, client = _client(args)
+    config = load_config(args.config)
+    payload = _load_payload(args, config)  # refused here, before the daemon is contacted
+    config, client = _client(args, config)
     with client:
-        loaded = client.request("load", _load_payload(args, config))
+        loaded = client.request("load", payload)
         client.request("arm")
         client.request("start")
         total = int(loaded["samples"])
@@ -317,6 +351,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``nsbc-rt``."""
+    from nsbc_rt.records.commands import add_read_options, add_record_parser
+
     parser = argparse.ArgumentParser(
         prog="nsbc-rt", description="Nonlinear Signal-Based Control for shake tables")
     parser.add_argument("--version", action="version", version=f"nsbc-rt {__version__}")
@@ -329,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--record", help="ground-motion record (default: the built-in SYNTHETIC "
                                       "ground motion)")
     sim.add_argument("--format", help="force the record format (default: detect)")
+    add_read_options(sim, with_format=False)
     sim.add_argument("--scale", type=_scales, default=[1.0],
                      help="comma-separated scale factors, e.g. 0.1,0.2,0.4")
     sim.add_argument("--case", type=_case, action="append",
@@ -348,6 +385,14 @@ def build_parser() -> argparse.ArgumentParser:
     stab.add_argument("--model", action="append", help="model name (repeatable; default all)")
     stab.add_argument("--json", action="store_true", help="one JSON object per model")
     stab.add_argument("--plots", metavar="DIR", help="write a PNG like Figure 11")
+    stab.add_argument("--sweep", action="store_true",
+                      help="scale the table's c0, k0 of one physical model (--model, default "
+                      "the first) and recommend the smallest factor with the [preflight] "
+                      "margins")
+    stab.add_argument("--frf", metavar="NPZ", help="with --sweep: the plant is this measured "
+                      "FRF (default: the [preflight] plant)")
+    stab.add_argument("--scales", type=_sweep_scales, metavar="FIRST,LAST,STEP",
+                      help="with --sweep: factors (default: [preflight] sweep_scales)")
     stab.set_defaults(func=cmd_stability)
 
     dmn = sub.add_parser("daemon", help="run the service (hard loop, telemetry, logger)",
@@ -373,6 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("record", nargs="?", help="ground-motion record (default: the "
                                                  "built-in SYNTHETIC ground motion)")
         p.add_argument("--format", help="force the record format (default: detect)")
+        add_read_options(p, with_format=False)
         p.add_argument("--scale", type=float, default=1.0, help="scale factor, e.g. 0.8")
         p.add_argument("--controller", choices=("ibc", "nsbc"),
                        help="controller (default: the config's first nsbc case)")
@@ -419,6 +465,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--json", action="store_true", help="one JSON object")
     rep.add_argument("--plots", metavar="DIR", help="write paper-style PNGs")
     rep.set_defaults(func=cmd_report)
+
+    add_record_parser(sub, DEFAULT_CONFIG)
 
     from nsbc_rt.sysid.command import add_parser as add_identify
 
