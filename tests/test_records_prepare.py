@@ -26,6 +26,7 @@ from nsbc_rt.records.capability import (
     TableLimits,
     check_capability,
     check_reference,
+    drive_limits,
     require_capability,
     table_limits,
 )
@@ -222,6 +223,26 @@ def test_capability_from_config_and_refusal(record_path, config, tmp_path) -> No
     cap = check_reference(full, rated)
     assert [c.quantity for c in cap.exceedances] == ["force"]
     assert cap.largest_scale == pytest.approx(5000.0 / (740.0 * np.max(np.abs(full.accel_mps2))))
+
+
+def test_open_loop_drive_is_checked_against_the_drive_limits_only(config) -> None:
+    # an identification drive (nsbc-rt identify): 10 mm of band-limited noise to 50 Hz has a
+    # command acceleration of hundreds of m/s^2 that the table never sees (its displacement
+    # loop filters it), so the accelerometer range and the force do not apply; the
+    # supervisor's drive limits do
+    fs = 1000.0
+    t = np.arange(0, 20.0, 1 / fs)
+    disp = 0.01 * np.sin(2 * np.pi * 30.0 * t) * np.sin(np.pi * t / 20.0) ** 2
+    vel = np.gradient(disp, 1 / fs)
+    accel = np.gradient(vel, 1 / fs)
+    assert np.max(np.abs(accel)) > 300.0
+    limits = drive_limits(config)
+    assert limits.accel_mps2 == config.safety.drive_accel_mps2 == 1000.0
+    assert limits.accel_limit_name == "drive_accel_mps2" and limits.moving_mass_kg is None
+    assert check_capability(accel, vel, disp, limits).fits
+    assert not check_capability(accel, vel, disp, table_limits(config)).fits
+    too_fast = check_capability(4 * accel, vel, disp, limits)
+    assert [c.quantity for c in too_fast.exceedances] == ["acceleration"]
 
 
 # --------------------------------------------------------------------------- sliding study

@@ -162,6 +162,25 @@ def table_limits(config) -> TableLimits:
                        moving_mass_kg=mass)
 
 
+def drive_limits(config) -> TableLimits:
+    """The limits of a reference that *is* the drive command (open-loop identification).
+
+    Played open loop, the reference displacement is written to the table as the
+    drive; the table's acceleration is not the reference's second derivative
+    (the table's own displacement loop filters it).  So only the supervisor's
+    drive limits apply: stroke, velocity and ``drive_accel_mps2`` of the
+    command; neither the accelerometers' range nor the actuator force.
+    """
+    safety = config.safety
+    if safety is None:
+        from nsbc_rt.rt.supervisor import SupervisorLimits
+
+        safety = SupervisorLimits()
+    return TableLimits(stroke_m=safety.drive_stroke_m, velocity_mps=safety.drive_velocity_mps,
+                       accel_mps2=safety.drive_accel_mps2, accel_limit_name="drive_accel_mps2",
+                       force_N=None, moving_mass_kg=None)
+
+
 def check_capability(accel_mps2: np.ndarray, vel_mps: np.ndarray, disp_m: np.ndarray,
                      limits: TableLimits, scale: float = 1.0) -> Capability:
     """Check a prepared reference (at ``scale``) against the table's limits.

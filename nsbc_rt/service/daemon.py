@@ -31,7 +31,7 @@ import numpy as np
 from nsbc_rt.config import Config, load_config
 from nsbc_rt.control.design import CONTROLLER_MODES, design_from_config
 from nsbc_rt.errors import ConfigError, NsbcError
-from nsbc_rt.records.capability import check_capability, table_limits
+from nsbc_rt.records.capability import check_capability, drive_limits, table_limits
 from nsbc_rt.rt.controller import pack_design
 from nsbc_rt.rt.ring import EventRing, SampleRing
 from nsbc_rt.rt.supervisor import describe_flags
@@ -310,9 +310,11 @@ class Daemon:
             raise PayloadError(f"controller must be one of {', '.join(CONTROLLER_MODES)}, "
                                f"not {mode!r}")
         design = design_from_config(config, mode, model)  # ConfigError/ModelError: refused
-        # the same check as load/simulate/run/record inspect (records/capability.py)
+        # the same check as load/simulate/run/record inspect (records/capability.py); open
+        # loop, the reference is the drive itself and only the drive limits apply
+        limits = drive_limits(config) if mode == "open_loop" else table_limits(config)
         capability = check_capability(arrays["reference_accel"], arrays["reference_vel"],
-                                      arrays["reference_disp"], table_limits(config),
+                                      arrays["reference_disp"], limits,
                                       float(metadata.get("scale", 1.0)))
         if not capability.fits:
             raise PayloadError(capability.message())
