@@ -46,3 +46,29 @@ def record_path(records_dir: Path) -> Callable[[str], Path]:
         return path
 
     return path_of
+
+
+#: the identification the sweep and pre-flight tests run on configs/paper-experiment.toml:
+#: 10 mm peak (nsbc-rt identify's convention), 120 s of drive, 20 s Welch segments (11
+#: averages).  10 mm is the smallest amplitude whose FRF stays coherent up to where F_sigma
+#: makes the loop small (2 and 5 mm end with |OL| = 0.97 and 0.55 at ~40 Hz:
+#: docs/REPRODUCTION.md, "Figure 13")
+EXPERIMENT_FRF_OPTIONS = {"amplitude_mm": 10.0, "duration_s": 120.0, "segment_s": 20.0}
+
+
+@pytest.fixture(scope="session")
+def experiment_frf(tmp_path_factory) -> Path:
+    """``frf.npz`` of the smallest usable identification of the experiment table.
+
+    Made by the ``nsbc-rt identify`` code path (:func:`nsbc_rt.sysid.identify.identify`,
+    in process on the simulated plant of ``configs/paper-experiment.toml`` with its
+    ``[plant.table]`` effects) with :data:`EXPERIMENT_FRF_OPTIONS`; once per session.
+    """
+    from nsbc_rt.config import load_config
+    from nsbc_rt.sysid.frf import save_frf
+    from nsbc_rt.sysid.identify import IdentifyOptions, identify
+
+    config = load_config(REPO_ROOT / "configs" / "paper-experiment.toml")
+    result = identify(config, IdentifyOptions(**EXPERIMENT_FRF_OPTIONS))
+    assert not result.stick["sim_slipped"], result.stick
+    return save_frf(result.frf, tmp_path_factory.mktemp("identify") / "frf-10mm.npz")

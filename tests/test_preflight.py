@@ -3,8 +3,11 @@
 The daemon runs the paper's plant with the table effects of
 ``configs/paper-experiment.toml`` (``[plant.table]``, friction 0.2):
 
-* against a 2 mm FRF of that table, arming NSBC with LM1 is refused with the
-  margins and the suggested scale, and the suggested model arms;
+* against the FRF of a 10 mm (peak) identification of that table, made in the
+  test by the ``nsbc-rt identify`` code path (conftest ``experiment_frf``; 10 mm is
+  the smallest amplitude whose FRF the margin analysis can use),
+  arming NSBC with LM1 is refused with the margins and the suggested scale, and
+  the suggested model arms;
 * against the bare table of eq 27 (the paper's analysis) LM1 passes the
   pre-flight, and at 10 % Kobe it diverges as in the paper's Fig. 15: the
   supervisor's divergence detector trips, the table ramps down, the log has the
@@ -13,9 +16,9 @@ The daemon runs the paper's plant with the table effects of
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,11 +26,8 @@ import pytest
 from test_daemon_faults import check_faulted_run, running_daemon
 
 from nsbc_rt.config import load_config
-from nsbc_rt.control.sweep import write_frf
+from nsbc_rt.control.sweep import sweep
 from nsbc_rt.service.mcap_read import read_run
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from frf_sim import simulated_frf  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -46,14 +46,18 @@ def experiment_edits() -> tuple[tuple[tuple[str, str], ...], str]:
 
 
 def test_arm_is_refused_below_the_margin_with_the_numbers_and_the_suggested_scale(
-        tmp_path, record_path):
+        tmp_path, record_path, experiment_frf):
     replace, table = experiment_edits()
-    frf_path = write_frf(tmp_path / "frf-2mm.npz",
-                         *simulated_frf(load_config(EXPERIMENT), 2.0, seconds=160.0),
-                         amplitude_mm=2.0, sample_rate_hz=1000.0)
-    append = (table + f'\n[preflight]\nplant = "frf"\nfrf_file = "{frf_path}"\n'
-              "min_gain_margin_db = 3.0\nmin_phase_margin_deg = 30.0\n"
-              '\n[models."LMrec"]\nkind = "physical"\ntable_scale = 1.55\n')
+    experiment = load_config(EXPERIMENT)
+    pre = experiment.preflight                   # the shipped minimums
+    against_frf = dataclasses.replace(experiment, preflight=dataclasses.replace(
+        pre, plant="frf", frf_file=str(experiment_frf)))
+    expected = sweep(against_frf, "LM1").recommended   # what the daemon must suggest
+    assert expected is not None and expected.factor > 1.0
+    append = (table + f'\n[preflight]\nplant = "frf"\nfrf_file = "{experiment_frf}"\n'
+              f"min_gain_margin_db = {pre.min_gain_margin_db!r}\n"
+              f"min_phase_margin_deg = {pre.min_phase_margin_deg!r}\n"
+              f'\n[models."LMrec"]\nkind = "physical"\ntable_scale = {expected.factor!r}\n')
     record = str(record_path("kobe1995_jma_ns.AT2"))
     with running_daemon(tmp_path / "d", replace=replace, append=append) as daemon:
         loaded = daemon.cli("load", record, "--scale", "0.1", "--model", "LM1")
@@ -64,16 +68,19 @@ def test_arm_is_refused_below_the_margin_with_the_numbers_and_the_suggested_scal
         assert len(lines) == 1 and "Traceback" not in refused.stderr, refused.stderr
         line = lines[0]
         assert "pre-flight" in line and "model 'LM1'" in line, line
-        gm = float(re.search(r"gain margin (-?[\d.]+) dB \(min 3 dB\)", line).group(1))
-        assert gm < 3.0, line
-        assert "frf-2mm.npz" in line and "2 mm" in line, line
+        gm = float(re.search(r"gain margin (-?[\d.]+) dB \(min "
+                             f"{pre.min_gain_margin_db:g}" r" dB\)", line).group(1))
+        # LM1 against the identified FRF: the 30 Hz mode makes the loop unstable
+        # (docs/REPRODUCTION.md, "stability --sweep": -1.9 dB with a 300 s test, -2.1 and
+        # -1.3 dB with 120 s tests of seeds 0 and 1)
+        assert gm < 0.0 and "closed loop UNSTABLE" in line, line
+        assert "frf-10mm.npz" in line and "10 mm peak" in line, line
         factor = float(re.search(r"suggested: table damping/stiffness x([\d.]+)", line)
                        .group(1))
+        assert factor == pytest.approx(expected.factor), line
         assert 1.2 <= factor <= 2.0, line
         assert daemon.status()["state"] == "LOADED"
-        # the suggested model arms (LMrec = the scale of configs/paper-experiment.toml's
-        # LM1.55, what the sweep recommends against this FRF)
-        assert factor == pytest.approx(1.55), line
+        # the suggested model arms
         assert daemon.cli("unload").returncode == 0
         loaded = daemon.cli("load", record, "--scale", "0.1", "--model", "LMrec")
         assert loaded.returncode == 0, loaded.stderr

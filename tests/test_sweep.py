@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
@@ -17,18 +16,15 @@ from nsbc_rt.config import PreflightConfig, load_config, parse_config
 from nsbc_rt.control.models import build_model, stick_state_g0d
 from nsbc_rt.control.stability import analyse
 from nsbc_rt.control.sweep import (
-    MeasuredFrf,
+    MeasuredPlant,
     margins_ok,
     preflight_check,
-    read_frf,
+    read_plant_frf,
     scaled_spec,
     sweep,
-    write_frf,
 )
 from nsbc_rt.errors import ConfigError, ModelError
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from frf_sim import simulated_frf  # noqa: E402
+from nsbc_rt.sysid.frf import Frf, save_frf
 
 REPO = Path(__file__).resolve().parents[1]
 SIM = REPO / "configs" / "paper-sim.toml"
@@ -36,38 +32,51 @@ EXPERIMENT = REPO / "configs" / "paper-experiment.toml"
 FREQ = np.geomspace(0.05, 60.0, 3000)
 
 
+def exact_frf(freq_hz: np.ndarray, values: np.ndarray, amplitude_mm: float = 2.0) -> Frf:
+    """An Frf holding ``values`` at ``freq_hz`` with coherence 1."""
+    return Frf(freq_hz, values, np.ones(freq_hz.size), amplitude_mm, 1000.0, 1, float("nan"))
+
+
+def write_exact(path: Path, frf: MeasuredPlant) -> Path:
+    """Save the FRF of ``frf`` as an ``frf.npz`` (:func:`save_frf`)."""
+    return save_frf(frf.frf, path)
+
+
 def mode_frf(config, zeta: float, freq_hz: np.ndarray = FREQ, f_mode: float = 30.0
-             ) -> MeasuredFrf:
+             ) -> MeasuredPlant:
     """Exact FRF y0/u of the stick-state table (eq 21) x actuator mode x delay tau."""
     s = 2j * np.pi * freq_hz
     num, den = stick_state_g0d(config.system)
     omega = 2 * np.pi * f_mode
     values = (np.polyval(num, s) / np.polyval(den, s) * np.exp(-s * config.system.delay_s)
               * omega ** 2 / (s * s + 2 * zeta * omega * s + omega ** 2))
-    return MeasuredFrf(freq_hz, values, np.ones(freq_hz.size), 2.0, 1000.0, "exact")
+    return MeasuredPlant(exact_frf(freq_hz, values))
 
 
 # --------------------------------------------------------------------------- FRF files
-def test_frf_round_trip_and_bad_files(tmp_path):
+def test_frf_files_are_read_with_the_sysid_reader(tmp_path):
+    # one reader of frf.npz (nsbc_rt.sysid.frf.load_frf); its errors become ModelError
     config = load_config(SIM)
     frf = mode_frf(config, 0.08)
-    path = write_frf(tmp_path / "a.npz", np.r_[0.0, frf.freq_hz], np.r_[1.0, frf.displacement],
-                     np.r_[0.0, frf.coherence], 2.0, 1000.0)
-    back = read_frf(path)
-    np.testing.assert_array_equal(back.freq_hz, frf.freq_hz)      # the DC bin is dropped
-    np.testing.assert_array_equal(back.displacement, frf.displacement)
-    assert back.amplitude_mm == 2.0 and back.sample_rate_hz == 1000.0
-    np.savez(tmp_path / "b.npz", freq_hz=frf.freq_hz, frf_real=frf.displacement.real)
-    with pytest.raises(ModelError, match="missing frf_imag, coherence"):
-        read_frf(tmp_path / "b.npz")
+    back = read_plant_frf(write_exact(tmp_path / "a.npz", frf))
+    np.testing.assert_array_equal(back.frf.freq_hz, frf.frf.freq_hz)
+    np.testing.assert_array_equal(back.frf.response, frf.frf.response)
+    assert back.frf.amplitude_mm == 2.0 and back.frf.sample_rate_hz == 1000.0
+    assert back.label == "measured FRF (2 mm peak, a.npz)"
+    np.savez(tmp_path / "b.npz", freq_hz=FREQ, frf_real=frf.frf.response.real)
+    with pytest.raises(ModelError, match="b.npz: not a valid frf.npz"):
+        read_plant_frf(tmp_path / "b.npz")
     (tmp_path / "c.npz").write_text("not a zip")
-    with pytest.raises(ModelError, match="cannot read"):
-        read_frf(tmp_path / "c.npz")
-    with pytest.raises(ModelError, match="cannot read"):
-        read_frf(tmp_path / "missing.npz")
-    write_frf(tmp_path / "d.npz", frf.freq_hz[::-1], frf.displacement, frf.coherence, 2, 1e3)
+    with pytest.raises(ModelError, match="not a valid frf.npz"):
+        read_plant_frf(tmp_path / "c.npz")
+    with pytest.raises(ModelError, match="not a valid frf.npz"):
+        read_plant_frf(tmp_path / "missing.npz")
+    backwards = MeasuredPlant(exact_frf(FREQ[::-1], frf.frf.response))
     with pytest.raises(ModelError, match="increasing"):
-        read_frf(tmp_path / "d.npz")
+        read_plant_frf(write_exact(tmp_path / "d.npz", backwards))
+    nan = MeasuredPlant(exact_frf(FREQ, np.where(FREQ > 10, np.nan, frf.frf.response)))
+    with pytest.raises(ModelError, match="non-finite"):
+        read_plant_frf(write_exact(tmp_path / "e.npz", nan))
 
 
 # --------------------------------------------------------------------------- margins
@@ -81,8 +90,7 @@ def test_frf_path_agrees_with_the_rational_analysis():
     spec = config.model("LM1.5")
     exact = analyse(spec, plant=plant)
     s = 2j * np.pi * FREQ
-    frf = MeasuredFrf(FREQ, lm1.g0d(s) * np.exp(-s * lm1.delay_s), np.ones(FREQ.size), 10.0,
-                      1000.0, "exact")
+    frf = MeasuredPlant(exact_frf(FREQ, lm1.g0d(s) * np.exp(-s * lm1.delay_s), 10.0))
     point = sweep(config, "LM1.5", [1.0], frf).points[0]
     assert point.result.gain_margin_db == pytest.approx(exact.gain_margin_db, abs=0.02)
     assert point.result.phase_crossover_hz == pytest.approx(exact.phase_crossover_hz,
@@ -144,8 +152,7 @@ def test_scaled_spec_multiplies_the_models_own_scales():
 
 def test_preflight_check_numbers_and_suggestion(tmp_path):
     config = load_config(SIM)
-    path = write_frf(tmp_path / "f.npz", FREQ, mode_frf(config, 0.08).displacement,
-                     np.ones(FREQ.size), 2.0, 1000.0)
+    path = write_exact(tmp_path / "f.npz", mode_frf(config, 0.08))
     pre = PreflightConfig(plant="frf", frf_file=str(path), sweep_scales=(1.0, 2.0, 0.1),
                           min_phase_margin_deg=25.0)
     config = dataclasses.replace(config, preflight=pre)
@@ -183,8 +190,7 @@ def test_preflight_section_parses_and_rejects_mistakes():
 # --------------------------------------------------------------------------- the CLI
 def test_cli_sweep_json_text_and_plots(tmp_path):
     config = load_config(SIM)
-    path = write_frf(tmp_path / "f.npz", FREQ, mode_frf(config, 0.08).displacement,
-                     np.ones(FREQ.size), 2.0, 1000.0)
+    path = write_exact(tmp_path / "f.npz", mode_frf(config, 0.08))
     proc = subprocess.run([*cli(), "stability", "--config", str(SIM), "--sweep", "--model",
                            "LM1", "--frf", str(path), "--scales", "1.0,1.6,0.1", "--json",
                            "--plots", str(tmp_path / "plots")],
@@ -207,18 +213,19 @@ def test_cli_sweep_json_text_and_plots(tmp_path):
 
 # --------------------------------------------------------------------------- the study
 @pytest.mark.slow
-def test_sweep_on_a_simulated_2mm_frf_flags_lm1_and_its_recommendation_is_stable(
-        record_path):
-    # issue 6, must show: stability --sweep against the small-amplitude FRF of the
-    # table with its effects flags LM1 and recommends a scale stable in simulation
+def test_sweep_on_an_identified_frf_flags_lm1_and_its_recommendation_is_stable(
+        record_path, experiment_frf):
+    # issue 6, must show: stability --sweep against the small-amplitude FRF that
+    # nsbc-rt identify measures on the table with its effects flags LM1 and recommends
+    # a scale that is stable in simulation (conftest experiment_frf: 10 mm peak, 120 s,
+    # the smallest amplitude the analysis can use)
     from nsbc_rt.records import read_record
     from nsbc_rt.records.prepare import prepare_reference
     from nsbc_rt.simulate import simulate
 
     config = load_config(EXPERIMENT)
-    freq, h1, coherence = simulated_frf(config, 2.0, seconds=160.0)
-    frf = MeasuredFrf(freq, h1, coherence, 2.0, config.sample_rate_hz, "sim-2mm")
-    result = sweep(config, "LM1", frf=frf)
+    result = sweep(config, "LM1", frf=read_plant_frf(experiment_frf))
+    assert "10 mm peak" in result.plant
     assert not result.points[0].passes and not result.points[0].result.stable
     best = result.recommended
     assert best is not None and 1.2 <= best.factor <= 2.0

@@ -17,9 +17,9 @@ phase margins at or above the ``[preflight]`` minimums (a loop without a
 crossing has an infinite margin).  The daemon refuses to arm NSBC with a model
 below the minimum (:func:`preflight_check`).
 
-FRF files are NPZ archives with ``freq_hz`` [Hz], ``frf_real``, ``frf_imag``
-(table displacement over drive [m/m]), ``coherence`` [-] and the scalars
-``amplitude_mm`` (drive amplitude of the test [mm]) and ``sample_rate_hz``.
+FRF files are the ``frf.npz`` that ``nsbc-rt identify`` writes, read with
+:func:`nsbc_rt.sysid.frf.load_frf` (the one reader of that format; layout in
+:mod:`nsbc_rt.sysid.frf` and docs/IDENTIFICATION.md).
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,45 +36,34 @@ import numpy as np
 from nsbc_rt.config import Config, PhysicalModelSpec
 from nsbc_rt.control.stability import StabilityResult, analyse
 from nsbc_rt.errors import ModelError
+from nsbc_rt.sysid.frf import Frf, FrfError, load_frf
 
-#: arrays and scalars an FRF file must hold
-FRF_KEYS = ("freq_hz", "frf_real", "frf_imag", "coherence", "amplitude_mm", "sample_rate_hz")
 #: base grid of the bare-table analysis in a sweep [Hz] (refined by ``analyse``)
 SWEEP_GRID_HZ = np.geomspace(1e-3, 1e3, 4001)
 
 
-# --------------------------------------------------------------------------- FRF files
+# --------------------------------------------------------------------------- FRF plants
 @dataclass(frozen=True, eq=False)
-class MeasuredFrf:
-    """A measured table FRF (H1 estimate of table displacement over drive).
+class MeasuredPlant:
+    """A measured table FRF used as the plant of the margin analysis.
 
     Attributes
     ----------
-    freq_hz
-        Frequencies [Hz], positive and increasing.
-    displacement
-        H(j 2 pi f) = y0 / u [m/m], the plant's delay included.
-    coherence
-        Magnitude-squared coherence [-].
-    amplitude_mm
-        Drive amplitude of the identification test [mm].
-    sample_rate_hz
-        Sample rate of the test [Hz].
-    path
-        File it was read from.
+    frf
+        The H1 estimate of table displacement over drive [m/m] (delay included),
+        as :func:`nsbc_rt.sysid.frf.estimate_frf` makes it.
+    source
+        File it was read from ("" if made in memory).
     """
 
-    freq_hz: np.ndarray
-    displacement: np.ndarray
-    coherence: np.ndarray
-    amplitude_mm: float
-    sample_rate_hz: float
-    path: str = ""
+    frf: Frf
+    source: str = ""
 
     @property
     def label(self) -> str:
-        """Plant description for reports."""
-        return f"measured FRF ({self.amplitude_mm:g} mm, {Path(self.path).name or 'memory'})"
+        """Plant description for reports: drive amplitude (peak) and file."""
+        name = Path(self.source).name if self.source else "memory"
+        return f"measured FRF ({self.frf.amplitude_mm:g} mm peak, {name})"
 
     def plant_g0a(self, min_coherence: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(freq [Hz], drive -> acceleration ``-(2 pi f)^2 H``) at the coherent points.
@@ -85,63 +73,32 @@ class MeasuredFrf:
         ModelError
             If fewer than 2 points have a coherence >= ``min_coherence``.
         """
-        keep = self.coherence >= min_coherence
+        keep = self.frf.coherence >= min_coherence
         if np.count_nonzero(keep) < 2:
-            raise ModelError(f"FRF {self.path}: fewer than 2 points with coherence >= "
-                             f"{min_coherence}")
-        freq = self.freq_hz[keep]
-        return freq, -(2 * np.pi * freq) ** 2 * self.displacement[keep]
+            raise ModelError(f"FRF {self.source or 'memory'}: fewer than 2 points with "
+                             f"coherence >= {min_coherence}")
+        freq = self.frf.freq_hz[keep]
+        return freq, -(2 * np.pi * freq) ** 2 * self.frf.response[keep]
 
 
-def read_frf(path: str | Path) -> MeasuredFrf:
-    """Read an FRF NPZ file (see the module docstring for its arrays).
-
-    Frequencies at or below 0 Hz are dropped (the DC bin of a Welch estimate).
+def read_plant_frf(path: str | Path) -> MeasuredPlant:
+    """Read an ``frf.npz`` of ``nsbc-rt identify`` as a plant (:func:`load_frf`).
 
     Raises
     ------
     ModelError
-        If the file is missing, not an NPZ, lacks an array, or holds arrays of
-        unequal length, non-finite values or non-increasing frequencies.
+        If the file is missing or not a valid ``frf.npz``, or holds non-finite
+        values.
     """
-    path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [key for key in FRF_KEYS if key not in data.files]
-            if missing:
-                raise ModelError(f"FRF {path}: missing {', '.join(missing)}")
-            arrays = {key: np.asarray(data[key], dtype=float) for key in FRF_KEYS}
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        if isinstance(exc, ModelError):
-            raise
-        raise ModelError(f"FRF {path}: cannot read ({exc})") from exc
-    freq = arrays["freq_hz"].ravel()
-    frf = arrays["frf_real"].ravel() + 1j * arrays["frf_imag"].ravel()
-    coherence = arrays["coherence"].ravel()
-    if not freq.size == frf.size == coherence.size:
-        raise ModelError(f"FRF {path}: freq_hz, frf_real, frf_imag and coherence must have "
-                         "equal lengths")
-    if not (np.all(np.isfinite(freq)) and np.all(np.isfinite(frf))):
+        frf = load_frf(path)
+    except FrfError as exc:
+        raise ModelError(f"FRF {exc}") from exc
+    if not (np.all(np.isfinite(frf.response)) and np.all(np.isfinite(frf.coherence))):
         raise ModelError(f"FRF {path}: non-finite values")
-    keep = freq > 0
-    freq, frf, coherence = freq[keep], frf[keep], coherence[keep]
-    if freq.size < 2 or np.any(np.diff(freq) <= 0):
-        raise ModelError(f"FRF {path}: needs >= 2 positive, increasing frequencies")
-    return MeasuredFrf(freq, frf, np.nan_to_num(coherence), float(arrays["amplitude_mm"]),
-                       float(arrays["sample_rate_hz"]), str(path))
-
-
-def write_frf(path: str | Path, freq_hz: np.ndarray, displacement: np.ndarray,
-              coherence: np.ndarray, amplitude_mm: float, sample_rate_hz: float) -> Path:
-    """Write an FRF in the NPZ format :func:`read_frf` reads."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("wb") as stream:
-        np.savez(stream, freq_hz=np.asarray(freq_hz, float),
-                 frf_real=np.real(displacement), frf_imag=np.imag(displacement),
-                 coherence=np.asarray(coherence, float), amplitude_mm=float(amplitude_mm),
-                 sample_rate_hz=float(sample_rate_hz))
-    return path
+    if frf.freq_hz.size < 2:
+        raise ModelError(f"FRF {path}: needs >= 2 frequencies")
+    return MeasuredPlant(frf, str(path))
 
 
 # --------------------------------------------------------------------------- margins
@@ -160,7 +117,7 @@ def scaled_spec(spec: PhysicalModelSpec, factor: float) -> PhysicalModelSpec:
                                stiffness_scale=spec.stiffness_scale * factor)
 
 
-def analyse_against(config: Config, spec, frf: MeasuredFrf | None = None,
+def analyse_against(config: Config, spec, frf: MeasuredPlant | None = None,
                     min_coherence: float = 0.0) -> StabilityResult:
     """Nyquist analysis of eq 19 for ``spec`` against the bare table or ``frf``.
 
@@ -244,16 +201,16 @@ def _physical(config: Config, model_name: str) -> PhysicalModelSpec:
     return spec
 
 
-def configured_frf(config: Config) -> MeasuredFrf | None:
+def configured_frf(config: Config) -> MeasuredPlant | None:
     """The ``[preflight]`` FRF (None for the bare table)."""
     pre = config.preflight
     if pre.plant != "frf":
         return None
-    return read_frf(pre.frf_path(config.path))
+    return read_plant_frf(pre.frf_path(config.path))
 
 
 def sweep(config: Config, model_name: str, factors: Sequence[float] | None = None,
-          frf: MeasuredFrf | None = None, *, use_configured_plant: bool = True,
+          frf: MeasuredPlant | None = None, *, use_configured_plant: bool = True,
           min_gain_margin_db: float | None = None,
           min_phase_margin_deg: float | None = None) -> SweepResult:
     """Analyse ``model_name`` with its table c0, k0 scaled by each factor.
@@ -370,7 +327,7 @@ def run_sweep_command(config: Config, model_names: Sequence[str] | None, frf_pat
         if not physical:
             raise ModelError(f"{config.path}: no physical model to sweep")
         name = physical[0]
-    frf = read_frf(frf_path) if frf_path else None
+    frf = read_plant_frf(frf_path) if frf_path else None
     factors = None
     if scales is not None:
         factors = dataclasses.replace(config.preflight, sweep_scales=scales).scales()
