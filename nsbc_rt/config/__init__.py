@@ -19,6 +19,7 @@ Layout of a config file (see ``configs/paper-sim.toml`` for a complete one)::
     [reference]   window, taper and padding of the reference record
     [metrics]     band of S_f
     [preflight]   minimum stability margins checked at arm and by stability --sweep
+    [driver]      the daemon's backend (default: [plant] backend); [driver.can] CAN settings
     [[simulate.case]]  controller/model pairs that `nsbc-rt simulate` runs
 """
 
@@ -30,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from nsbc_rt.config.driver import CanConfig, DriverConfig, parse_driver
 from nsbc_rt.config.plant import (
     FAULT_CHANNELS,
     FAULT_TIME_BASES,
@@ -47,10 +49,10 @@ from nsbc_rt.config.service import DaemonConfig, RealtimeConfig, parse_daemon, p
 from nsbc_rt.errors import ConfigError
 
 __all__ = [
-    "FAULT_CHANNELS", "FAULT_TIME_BASES", "GRAVITY_MPS2", "CaseConfig", "Config",
-    "ControllerConfig", "DaemonConfig", "FaultInjection", "FrictionConfig", "MetricsConfig",
-    "ModelSpec", "PREFLIGHT_PLANTS", "PhysicalModelSpec", "PlantConfig", "PreflightConfig",
-    "RealtimeConfig", "ReferenceConfig",
+    "FAULT_CHANNELS", "FAULT_TIME_BASES", "GRAVITY_MPS2", "CanConfig", "CaseConfig", "Config",
+    "ControllerConfig", "DaemonConfig", "DriverConfig", "FaultInjection", "FrictionConfig",
+    "MetricsConfig", "ModelSpec", "PREFLIGHT_PLANTS", "PhysicalModelSpec", "PlantConfig",
+    "PreflightConfig", "RealtimeConfig", "ReferenceConfig",
     "Storey", "StoreySpring", "SystemParams", "TableEffects", "TransferFunctionModelSpec",
     "load_config", "parse_config",
 ]
@@ -196,6 +198,8 @@ class Config:
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     safety: Any = None
     preflight: PreflightConfig = field(default_factory=PreflightConfig)
+    #: ``[driver]``: the daemon's backend; None: ``[plant] backend`` (the simulated plant)
+    driver: DriverConfig | None = None
 
     def model(self, name: str) -> ModelSpec:
         """The model called ``name``; a :class:`ConfigError` if there is none."""
@@ -351,6 +355,8 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
 
     realtime = parse_realtime(top.sub("realtime", {}))
     daemon = parse_daemon(top.sub("daemon", {}))
+    driver = parse_driver(top.sub("driver"), fs) if "driver" in data else None
+    top.used.add("driver")
 
     from nsbc_rt.rt.supervisor import limits_from_mapping
 
@@ -387,6 +393,7 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
         daemon=daemon,
         safety=safety,
         preflight=preflight,
+        driver=driver,
     )
 
 
