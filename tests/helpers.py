@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import sys
 from pathlib import Path
@@ -92,3 +93,48 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
         control.close()
         samples.close()
         events.close()
+
+
+@contextlib.contextmanager
+def paper_daemon(folder: Path, rig_prefix: str = "test"):
+    """``nsbc-rt daemon`` on configs/paper-sim.toml with its own port, rig name, run and
+    shared-memory folders; yields ``(proc, config_path, folder)`` once it answers
+    ``status``, and stops it with SIGTERM, by its PID, afterwards."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    paper = Path(__file__).resolve().parents[1] / "configs" / "paper-sim.toml"
+    text = paper.read_text()
+    for old, new in (('rig = "paper-sim"', f'rig = "{rig_prefix}{os.getpid()}"'),
+                     ("port = 7447", f"port = {free_port()}"),
+                     ('run_dir = "runs"', f'run_dir = "{folder / "runs"}"'),
+                     ("ring_seconds = 10.0", f'ring_seconds = 10.0\nshm_dir = "{folder}"')):
+        assert old in text, old
+        text = text.replace(old, new)
+    config = folder / "daemon.toml"
+    config.write_text(text)
+    log = open(folder / "daemon.log", "w")
+    proc = subprocess.Popen([*cli(), "daemon", "--config", str(config)], stdout=log,
+                            stderr=subprocess.STDOUT, cwd=folder)
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            status = subprocess.run([*cli(), "status", "--config", str(config), "--json"],
+                                    capture_output=True, text=True, timeout=60)
+            if status.returncode == 0:
+                break
+            assert proc.poll() is None, (folder / "daemon.log").read_text()
+            assert time.monotonic() < deadline, "daemon did not come up"
+            time.sleep(0.5)
+        yield proc, config, folder
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        log.close()

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import cli, free_port
+from helpers import cli, paper_daemon
 
 from nsbc_rt.config import load_config
 from nsbc_rt.records import read_record
@@ -26,37 +24,8 @@ PAPER = REPO / "configs" / "paper-sim.toml"
 @pytest.fixture()
 def daemon(tmp_path):
     """A daemon on its own port, rig name, run and shared-memory folders."""
-    rig = f"test{os.getpid()}"
-    text = PAPER.read_text()
-    text = text.replace('rig = "paper-sim"', f'rig = "{rig}"')
-    text = text.replace("port = 7447", f"port = {free_port()}")
-    text = text.replace('run_dir = "runs"', f'run_dir = "{tmp_path / "runs"}"')
-    text = text.replace("ring_seconds = 10.0", f'ring_seconds = 10.0\nshm_dir = "{tmp_path}"')
-    config = tmp_path / "daemon.toml"
-    config.write_text(text)
-    log = open(tmp_path / "daemon.log", "w")
-    proc = subprocess.Popen([*cli(), "daemon", "--config", str(config)], stdout=log,
-                            stderr=subprocess.STDOUT, cwd=tmp_path)
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            status = subprocess.run([*cli(), "status", "--config", str(config), "--json"],
-                                    capture_output=True, text=True, timeout=60)
-            if status.returncode == 0:
-                break
-            assert proc.poll() is None, (tmp_path / "daemon.log").read_text()
-            assert time.monotonic() < deadline, "daemon did not come up"
-            time.sleep(0.5)
-        yield proc, config, tmp_path
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        log.close()
+    with paper_daemon(tmp_path, "test") as running:
+        yield running
 
 
 def _run(config: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
