@@ -45,6 +45,9 @@ from nsbc_rt.service.states import Command, IllegalTransitionError, State, next_
 
 _F = FIELD_INDEX
 _COMPUTE = FIELD_INDEX["compute_us"]
+#: which of HardLoop._arrays_of() the step changes: zi, drive history, its position, out,
+#: supervisor state (the rest are parameters)
+_STATE_ARRAYS = (1, 4, 5, 6, 7)
 
 
 class HardLoop:
@@ -109,7 +112,6 @@ class HardLoop:
         self._shadow_rows = np.zeros((2, N_FIELDS))
         self._shadow_header = np.zeros_like(samples.header)
         self._shadow_words = np.zeros_like(control.words)
-        self._shadow_supervisor = np.zeros_like(self.supervisor.state)
 
     def warm_up(self) -> None:
         """Compile or load every numba kernel before the first paced cycle."""
@@ -176,10 +178,9 @@ class HardLoop:
             controller = NsbcController.from_packed(packed, kernel=self.kernel)
             self.controller, self.reference = controller, np.ascontiguousarray(reference)
             self._step_arrays = self._arrays_of(controller)
-            self._shadow_arrays = (controller.sos, controller.zi.copy(), controller.sections,
-                                   controller.gains, controller.drive_history.copy(),
-                                   controller.history_pos.copy(), controller.out.copy(),
-                                   self._shadow_supervisor, self.supervisor.limits_array)
+            # the pre-warm's copies: the state arrays copied, the parameters shared
+            self._shadow_arrays = tuple(a.copy() if i in _STATE_ARRAYS else a
+                                        for i, a in enumerate(self._step_arrays))
             self.n_reference = reference.shape[1]
             self.control.words[cb.C_TOTAL] = self.n_reference
             self._set_state(target, plan=argument, samples=self.n_reference)
@@ -264,9 +265,8 @@ class HardLoop:
         measurement = self.driver.read()
         if self.state == State.RUNNING:
             real, shadow = self._step_arrays, self._shadow_arrays
-            for i in (1, 4, 5, 6):  # zi, drive history, its position, out
+            for i in _STATE_ARRAYS:
                 np.copyto(shadow[i], real[i])
-            np.copyto(self._shadow_supervisor, self.supervisor.state)
             self._running_step(*shadow, self.reference, self.k, measurement[MEAS_TABLE_ACCEL],
                                measurement[MEAS_TABLE_DISP], True, 0, self._shadow_row)
         self._finish_sample(self._shadow_rows, self._shadow_header, self._shadow_row,
