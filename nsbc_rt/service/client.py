@@ -13,6 +13,7 @@ import time
 
 from nsbc_rt.config import DaemonConfig
 from nsbc_rt.errors import NsbcError
+from nsbc_rt.service.zenoh_session import close_session
 
 
 class DaemonUnreachableError(NsbcError, ConnectionError):
@@ -103,7 +104,7 @@ class DaemonClient:
     def close(self) -> None:
         """Close the session (idempotent)."""
         if self.session is not None:
-            self.session.close()
+            close_session(self.session)
             self.session = None
 
     def __enter__(self) -> DaemonClient:

@@ -38,6 +38,7 @@ from nsbc_rt.rt.supervisor import describe_flags
 from nsbc_rt.service import control as cb
 from nsbc_rt.service.states import Command, State
 from nsbc_rt.service.systemd import notify
+from nsbc_rt.service.zenoh_session import close_session
 
 COMMANDS = ("load", "arm", "disarm", "unload", "start", "stop", "abort", "clear", "status")
 
@@ -241,7 +242,7 @@ class Daemon:
         for queryable in self.queryables:
             queryable.undeclare()
         if self.session is not None:
-            self.session.close()
+            close_session(self.session)
         for shared in (self.samples, self.events, self.control):
             if shared is not None:
                 shared.close()

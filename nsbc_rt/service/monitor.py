@@ -44,6 +44,7 @@ from nsbc_rt.service.telemetry_codec import (
     decode_status,
     key_expressions,
 )
+from nsbc_rt.service.zenoh_session import close_session
 
 REFRESH_HZ = 5.0        #: redraws per second on a terminal
 PIPE_REFRESH_S = 1.0    #: one block per this many seconds when not a terminal [s]
@@ -425,7 +426,7 @@ def run_monitor(daemon_config: Any, *, duration_s: float | None = None, once: bo
                 sub.undeclare()
             except zenoh.ZError:
                 pass
-        session.close()
+        close_session(session)
 
 
 def _once(state: MonitorState, stream: TextIO, rig: str, endpoint: str, ascii_only: bool,

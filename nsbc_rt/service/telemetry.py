@@ -50,6 +50,7 @@ from nsbc_rt.service.telemetry_codec import (
     key_expressions,
     telemetry_schema,
 )
+from nsbc_rt.service.zenoh_session import close_session, run_until_stopped
 
 PERIOD_S = 0.020        #: poll period of the rings [s] (-> ~50 batches/s)
 STATUS_PERIOD_S = 0.1   #: status period [s]
@@ -444,7 +445,7 @@ def run_telemetry(ring_path: str | Path, events_path: str | Path | None, rig: st
     finally:
         if publisher is not None:
             publisher.close()
-        session.close()
+        close_session(session)
         for shared in opened:
             if shared is not None:
                 shared.close()
@@ -479,9 +480,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        run_telemetry(args.samples, args.events, args.rig, args.zenoh, stop,
-                      control_path=args.control, start=args.start, band_hz=args.band,
-                      window_s=args.window_s, allow_remote=args.allow_remote)
+        run_until_stopped(
+            lambda: run_telemetry(args.samples, args.events, args.rig, args.zenoh, stop,
+                                  control_path=args.control, start=args.start,
+                                  band_hz=args.band, window_s=args.window_s,
+                                  allow_remote=args.allow_remote),
+            stop, name="nsbc-rt telemetry")
     except NsbcError as exc:
         print(f"nsbc-rt telemetry: {exc}", file=sys.stderr)
         return exc.exit_code
