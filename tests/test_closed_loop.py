@@ -59,13 +59,28 @@ def _linear(config, sample_rate_hz=None, delay_s=None):
                                         (10000.0, 0.00433)])
 def test_linear_plant_exact_model_sigma_at_round_off(config, fs, delay_s):
     """Friction and yielding off, model exact: the controller, the model's
-    discretisation and the delay are consistent, so sigma is round-off."""
+    discretisation and the delay are consistent, so sigma is round-off.
+
+    Round-off relative to the motion: at 10 kHz the discrete poles sit within
+    ~1e-3 of z = 1 and amplify double precision by ~1e6, so the measured peak
+    sigma is 1.1e-9 m/s^2 against a 3 m/s^2 table (3.7e-10 relative), 1e-11 at
+    1 kHz.  It does not change with the RK4 substep (1e-4 .. 1.25e-5 s at
+    10 kHz: 1.06-1.12e-9), so it is round-off, not integration error.  Its last
+    digits depend on the library builds: an absolute 1e-9 passed CI on
+    2026-12-14 and failed on 2026-12-17 at 1.12e-9 after a fresh install
+    (numpy 2.4.6, scipy 1.17.1, numba 0.68.1), hence a bound relative to the
+    table's peak acceleration.
+    """
     linear = _linear(config, fs, delay_s)
     record = synthetic_record(seed=3, duration_s=8.0, pga_mps2=3.0)
     reference = prepare_reference(record, fs, 1.0, linear.reference)
     result = simulate(linear, reference, "nsbc", "LM1")
-    assert np.max(np.abs(result.parts["sigma"])) < 1e-9
-    assert np.max(np.abs(result.parts["u_sigma"])) < 1e-9
+    round_off = 1e-9 * np.max(np.abs(result.table_accel))  # [m/s^2]
+    assert np.max(np.abs(result.parts["sigma"])) < round_off
+    # u_sigma [m] is sigma through K_sigma = -F_sigma/Gbar, whose gain is at most
+    # 0.62 s^2 at any frequency (|F_sigma/G0a| of LM1 evaluated on 0.01-1000 Hz)
+    band_gain_s2 = 1.0  # [s^2]
+    assert np.max(np.abs(result.parts["u_sigma"])) < round_off * band_gain_s2
     assert result.S_f > 99.9
 
 
