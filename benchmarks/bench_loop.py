@@ -255,9 +255,9 @@ def toml_variant(text: str, changes: dict[tuple[str, str], object]) -> str:
 
 
 def write_config(workdir: Path, rate_hz: float, priority: int, duration_s: float,
-                 tag: str, prewarm_ns: int | None = None) -> Path:
+                 tag: str, prewarm_ns: int | None = None, spin_ns: int | None = None) -> Path:
     """The paper config at ``rate_hz`` for one benchmark run (own rig, port, run dir);
-    ``prewarm_ns`` overrides ``[realtime] prewarm_ns`` (None: the config's)."""
+    ``prewarm_ns`` and ``spin_ns`` override ``[realtime]`` (None: the config's)."""
     base = tomllib.loads(CONFIG.read_text())
     overruns = int(base["safety"]["max_consecutive_overruns"] * rate_hz
                    / base["loop"]["sample_rate_hz"])  # the same time span at every rate
@@ -271,6 +271,7 @@ def write_config(workdir: Path, rate_hz: float, priority: int, duration_s: float
         ("realtime", "sched_fifo_priority"): int(priority),
         ("safety", "max_consecutive_overruns"): overruns,
         **({} if prewarm_ns is None else {("realtime", "prewarm_ns"): int(prewarm_ns)}),
+        **({} if spin_ns is None else {("realtime", "spin_ns"): int(spin_ns)}),
     })
     path = workdir / f"bench-{tag}.toml"
     path.write_text(text)
@@ -640,6 +641,8 @@ def main() -> int:
     parser.add_argument("--no-cyclictest", action="store_true")
     parser.add_argument("--prewarm-ns", type=int, default=None,
                         help="override [realtime] prewarm_ns of the loop runs (0: off)")
+    parser.add_argument("--spin-ns", type=int, default=None,
+                        help="override [realtime] spin_ns of the loop runs")
     parser.add_argument("--no-consumers", action="store_true",
                         help="skip the 5 kHz run with the telemetry and logger processes")
     parser.add_argument("--consumers-rate", type=float, default=5000.0)
@@ -682,7 +685,8 @@ def main() -> int:
                         print(f"hard loop at {rate} Hz for {args.duration} s ...",
                               file=sys.stderr)
                         config = write_config(workdir, rate, args.priority, args.duration,
-                                              f"{rate}-r{index + 1}", args.prewarm_ns)
+                                              f"{rate}-r{index + 1}", args.prewarm_ns,
+                                              args.spin_ns)
                         with Phase() as phase:
                             entry["loop"] = run_loop(config, record, args.scale, args.duration,
                                                      False)
@@ -697,7 +701,7 @@ def main() -> int:
             print(f"hard loop + telemetry + logger at {rate:.0f} Hz for {args.duration} s ...",
                   file=sys.stderr)
             config = write_config(workdir, rate, args.priority, args.duration, "consumers",
-                                  args.prewarm_ns)
+                                  args.prewarm_ns, args.spin_ns)
             with Phase() as phase:
                 results["consumers"] = run_loop(config, record, args.scale, args.duration, True)
             results["phases"]["consumers"] = phase.summary()
