@@ -255,9 +255,10 @@ def toml_variant(text: str, changes: dict[tuple[str, str], object]) -> str:
 
 
 def write_config(workdir: Path, rate_hz: float, priority: int, duration_s: float,
-                 tag: str, prewarm_ns: int | None = None, spin_ns: int | None = None) -> Path:
+                 tag: str, prewarm_ns: int | None = None, spin_ns: int | None = None,
+                 cpu: int | None = None) -> Path:
     """The paper config at ``rate_hz`` for one benchmark run (own rig, port, run dir);
-    ``prewarm_ns`` and ``spin_ns`` override ``[realtime]`` (None: the config's)."""
+    ``prewarm_ns``, ``spin_ns`` and ``cpu`` override ``[realtime]`` (None: the config's)."""
     base = tomllib.loads(CONFIG.read_text())
     overruns = int(base["safety"]["max_consecutive_overruns"] * rate_hz
                    / base["loop"]["sample_rate_hz"])  # the same time span at every rate
@@ -272,6 +273,7 @@ def write_config(workdir: Path, rate_hz: float, priority: int, duration_s: float
         ("safety", "max_consecutive_overruns"): overruns,
         **({} if prewarm_ns is None else {("realtime", "prewarm_ns"): int(prewarm_ns)}),
         **({} if spin_ns is None else {("realtime", "spin_ns"): int(spin_ns)}),
+        **({} if cpu is None else {("realtime", "cpu"): int(cpu)}),
     })
     path = workdir / f"bench-{tag}.toml"
     path.write_text(text)
@@ -643,6 +645,8 @@ def main() -> int:
                         help="override [realtime] prewarm_ns of the loop runs (0: off)")
     parser.add_argument("--spin-ns", type=int, default=None,
                         help="override [realtime] spin_ns of the loop runs")
+    parser.add_argument("--cpu", type=int, default=None,
+                        help="override [realtime] cpu of the loop runs (-1: no pinning)")
     parser.add_argument("--no-consumers", action="store_true",
                         help="skip the 5 kHz run with the telemetry and logger processes")
     parser.add_argument("--consumers-rate", type=float, default=5000.0)
@@ -686,7 +690,7 @@ def main() -> int:
                               file=sys.stderr)
                         config = write_config(workdir, rate, args.priority, args.duration,
                                               f"{rate}-r{index + 1}", args.prewarm_ns,
-                                              args.spin_ns)
+                                              args.spin_ns, args.cpu)
                         with Phase() as phase:
                             entry["loop"] = run_loop(config, record, args.scale, args.duration,
                                                      False)
@@ -701,7 +705,7 @@ def main() -> int:
             print(f"hard loop + telemetry + logger at {rate:.0f} Hz for {args.duration} s ...",
                   file=sys.stderr)
             config = write_config(workdir, rate, args.priority, args.duration, "consumers",
-                                  args.prewarm_ns, args.spin_ns)
+                                  args.prewarm_ns, args.spin_ns, args.cpu)
             with Phase() as phase:
                 results["consumers"] = run_loop(config, record, args.scale, args.duration, True)
             results["phases"]["consumers"] = phase.summary()
