@@ -77,10 +77,7 @@ def test_linear_plant_exact_model_sigma_at_round_off(config, fs, delay_s):
     result = simulate(linear, reference, "nsbc", "LM1")
     round_off = 1e-9 * np.max(np.abs(result.table_accel))  # [m/s^2]
     assert np.max(np.abs(result.parts["sigma"])) < round_off
-    # u_sigma [m] is sigma through K_sigma = -F_sigma/Gbar, whose gain is at most
-    # 0.62 s^2 at any frequency (|F_sigma/G0a| of LM1 evaluated on 0.01-1000 Hz)
-    band_gain_s2 = 1.0  # [s^2]
-    assert np.max(np.abs(result.parts["u_sigma"])) < round_off * band_gain_s2
+    assert np.max(np.abs(result.parts["u_sigma"])) < 1e-9  # [m]; 1.0e-10 measured at 10 kHz
     assert result.S_f > 99.9
 
 
