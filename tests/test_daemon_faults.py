@@ -508,6 +508,12 @@ def test_sigterm_mid_run_ramps_down_flushes_the_log_and_exits_cleanly(tmp_path):
     ramp = drive[running - 2:]
     fs = daemon.config.sample_rate_hz
     safety = daemon.config.safety
-    # the ramp's own bounds (nsbc_rt.rt.ramp), plus round-off
-    assert np.max(np.abs(np.diff(ramp[1:]))) * fs <= safety.ramp_velocity_mps + TINY
+    # the ramp's own bounds (nsbc_rt.rt.ramp), plus round-off.  Velocity: the ramp
+    # inherits the last RUNNING step and, if that is above v_max, first brakes it at
+    # a_max ("the velocity bound is applied only where the acceleration box reaches it")
+    steps = np.abs(np.diff(ramp[1:]))                       # ramp steps d[k] [m]
+    inherited = abs(ramp[1] - ramp[0])                      # the last RUNNING step [m]
+    braked = inherited - np.arange(1, steps.size + 1) * safety.ramp_accel_mps2 / fs**2
+    allowed = np.maximum(safety.ramp_velocity_mps / fs, braked)
+    assert np.all(steps <= allowed + TINY), (steps[:5], inherited)
     assert np.max(np.abs(np.diff(ramp[1:], 2))) * fs**2 <= safety.ramp_accel_mps2 + 1e-6
