@@ -1,12 +1,8 @@
 """Benchmark: the hard loop's wake-up latency and compute time against cyclictest.
 
-For each rate (1 kHz and 5 kHz by default), one after the other, never
-concurrently:
+For each rate (1 kHz and 5 kHz by default), one after the other:
 
-1. ``cyclictest`` (Debian's rt-tests) with one SCHED_FIFO thread at the same
-   priority and interval, ``mlockall``, for ``--duration`` seconds, histogram
-   in JSON;
-2. the real hard loop: the daemon's own code (:class:`~nsbc_rt.service.daemon.Daemon`)
+1. the real hard loop: the daemon's own code (:class:`~nsbc_rt.service.daemon.Daemon`)
    creates the rings and starts ``python -m nsbc_rt.service.hardloop`` with
    ``configs/paper-sim.toml`` at that rate (the simulated plant in the loop
    process, RK4 substep 5e-5 s: 20 substeps at 1 kHz, 4 at 5 kHz), loads JMA
@@ -14,7 +10,16 @@ concurrently:
    tiled to ``--duration`` seconds, and runs it.  Everything is measured from
    the ring rows of the RUNNING samples: wake-up latency per deadline, missed
    deadlines (woken more than half a period late) and the per-sample compute
-   time (read -> step -> supervise -> write -> ring push).
+   time (read -> step -> supervise -> write -> ring push);
+2. ``cyclictest`` (Debian's rt-tests) with one SCHED_FIFO thread at the same
+   priority and interval, ``mlockall``, for ``--duration`` seconds, histogram
+   in JSON.  By default (``--cyclictest-mode concurrent``) it runs *at the
+   same time* as the loop, each pinned to its own CPU, swapping CPUs from
+   round to round.  This VM's host noise changes several-fold from one minute
+   to the next, while two cyclictest threads on the two vCPUs see the same
+   noise within ~10 % in every 10 s window (docs/BENCHMARKS.md (c), session
+   4): run side by side, the two measure the same host.  ``alternate`` runs
+   them one after the other instead (the method of sessions 1-3).
 
 Then (3) one more run at 5 kHz with the daemon's telemetry and logger processes
 (``python -m nsbc_rt.service.telemetry`` / ``python -m nsbc_rt.service.mcap_log``,
@@ -119,6 +124,48 @@ class Phase:
                 "steal_percent": round(self.steal_percent, 1)}
 
 
+_PROBE = """
+import os, sys, time
+os.sched_setaffinity(0, {int(sys.argv[1])})
+mono, gaps = time.monotonic_ns, []
+prev = mono()
+end = prev + int(float(sys.argv[2]) * 1e9)
+while prev < end:
+    now = mono()
+    if now - prev > 5000:
+        gaps.append(now - prev)
+    prev = now
+print(" ".join(map(str, gaps)))
+"""
+
+
+def host_interruptions(duration_s: float = 5.0) -> dict:
+    """How often the host takes each vCPU away: a spin that reads the clock.
+
+    One SCHED_OTHER process per CPU (one after the other, nothing else of the
+    benchmark running) reads the monotonic clock in a tight loop for
+    ``duration_s``; a gap of more than 5 us between two reads is time the
+    vCPU spent elsewhere (host preemption, the guest's own 250 Hz tick and
+    interrupts).  A per-sample computation of length ``c`` is hit by a gap
+    about ``rate x (c + gap)`` of the time: that, not the code, sets the
+    compute p99 once it is more than 1 %.
+    """
+    result = {}
+    for cpu in sorted(os.sched_getaffinity(0)):
+        proc = subprocess.run([sys.executable, "-c", _PROBE, str(cpu), str(duration_s)],
+                              capture_output=True, text=True, timeout=duration_s + 30,
+                              check=True)
+        gaps = np.array([int(v) for v in proc.stdout.split()], dtype=np.float64) * 1e-3
+        result[f"cpu{cpu}"] = {
+            "gaps_over_5us_per_s": round(gaps.size / duration_s, 1),
+            "gaps_over_20us_per_s": round(float(np.count_nonzero(gaps > 20)) / duration_s, 1),
+            "gaps_over_40us_per_s": round(float(np.count_nonzero(gaps > 40)) / duration_s, 1),
+            "gaps_over_500us_per_s": round(float(np.count_nonzero(gaps > 500)) / duration_s, 2),
+            "median_gap_us": round(float(np.median(gaps)), 1) if gaps.size else 0.0,
+            "time_away_percent": round(float(gaps.sum()) * 1e-4 / duration_s, 2)}
+    return result
+
+
 # --------------------------------------------------------------------------- statistics
 def latency_stats(values_us: np.ndarray, period_us: float, stalls: int) -> dict:
     """p50/p99/p99.9/max and missed deadlines (> half a period late) of latencies.
@@ -179,21 +226,44 @@ def cyclictest_path() -> str | None:
     return path
 
 
-def run_cyclictest(binary: str, interval_us: int, priority: int, duration_s: int,
-                   workdir: Path) -> dict:
-    """One cyclictest run: one FIFO thread, mlockall, histogram in JSON."""
-    out = workdir / f"cyclictest-{interval_us}us.json"
+def start_cyclictest(binary: str, interval_us: int, priority: int, duration_s: int,
+                     workdir: Path, cpu: int | None = None, tag: str = "") -> tuple:
+    """Start one cyclictest run: one FIFO thread, mlockall, histogram in JSON.
+
+    ``cpu`` pins its thread (``-a``).  Returns a handle for
+    :func:`finish_cyclictest`.
+    """
+    out = workdir / f"cyclictest-{interval_us}us{tag}.json"
     cmd = [binary, "-m", "-q", "-t", "1", "--policy=fifo", "-p", str(priority),
-           "-i", str(interval_us), "-D", str(duration_s), "-h", str(HIST_MAX_US),
-           f"--json={out}"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60)
+           "-i", str(interval_us), "-D", str(duration_s), "-h", str(HIST_MAX_US)]
+    if cpu is not None:
+        cmd += ["-a", str(cpu)]
+    cmd.append(f"--json={out}")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, cmd, out, interval_us, duration_s
+
+
+def finish_cyclictest(handle: tuple, cancel: bool = False) -> dict | None:
+    """Wait for a :func:`start_cyclictest` run and read its histogram
+    (``cancel``: end it now, by its PID, and return None)."""
+    proc, cmd, out, interval_us, duration_s = handle
+    if cancel:
+        proc.kill()
+        proc.communicate()
+        return None
+    try:
+        stdout, stderr = proc.communicate(timeout=duration_s + 60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise RuntimeError("cyclictest did not end in time") from None
     if proc.returncode != 0 or not out.is_file():
-        raise RuntimeError(f"cyclictest failed ({proc.returncode}): {proc.stderr.strip()}")
+        raise RuntimeError(f"cyclictest failed ({proc.returncode}): {stderr.strip()}")
     thread = json.loads(out.read_text())["thread"]["0"]
     hist = thread["histogram"]
     lat = np.array([int(k) for k in hist], dtype=np.float64)
     counts = np.array([hist[k] for k in hist], dtype=np.int64)
-    overflow = re.search(r"# Histogram Overflows: *(\d+)", proc.stdout)
+    overflow = re.search(r"# Histogram Overflows: *(\d+)", stdout)
     overflows = int(overflow.group(1)) if overflow else 0
     if overflows:  # beyond the histogram: count them at the maximum (a lower bound)
         lat = np.append(lat, float(thread["max"]))
@@ -205,6 +275,13 @@ def run_cyclictest(binary: str, interval_us: int, priority: int, duration_s: int
     return result
 
 
+def run_cyclictest(binary: str, interval_us: int, priority: int, duration_s: int,
+                   workdir: Path) -> dict:
+    """One cyclictest run on its own (the ``alternate`` mode)."""
+    return finish_cyclictest(start_cyclictest(binary, interval_us, priority, duration_s,
+                                              workdir))
+
+
 def cyclictest_stats(lat: np.ndarray, counts: np.ndarray, interval_us: float) -> dict:
     """Per-wake-up and per-deadline statistics of a cyclictest histogram."""
     stalls = int(counts[lat > 1000.0].sum())
@@ -213,6 +290,22 @@ def cyclictest_stats(lat: np.ndarray, counts: np.ndarray, interval_us: float) ->
     per_deadline = latency_stats(expand_per_deadline(lat, counts, interval_us), interval_us,
                                  stalls)
     return {"per_wakeup": native, "per_deadline": per_deadline}
+
+
+def concurrent_cpus(loop_cpu: int | None, index: int) -> tuple[int, int]:
+    """(loop CPU, cyclictest CPU) of round ``index`` in the concurrent mode.
+
+    The two swap CPUs from round to round (so neither keeps a quieter vCPU)
+    unless ``loop_cpu`` (``--cpu``) fixes the loop's; cyclictest takes
+    another CPU of this process's affinity set.
+    """
+    cpus = sorted(os.sched_getaffinity(0))
+    if loop_cpu is None or loop_cpu < 0:
+        loop_cpu = cpus[(index + 1) % 2]
+    others = [c for c in cpus if c != loop_cpu]
+    if not others:
+        raise ValueError(f"no CPU besides {loop_cpu} for cyclictest")
+    return loop_cpu, others[0]
 
 
 # --------------------------------------------------------------------------- the loop
@@ -337,8 +430,13 @@ class TelemetryCounter:
 
 
 def run_loop(config_path: Path, record, scale: float, duration_s: float,
-             consumers: bool) -> dict:
-    """One paced run of the real hard loop; statistics from the ring rows."""
+             consumers: bool, alongside=None) -> dict:
+    """One paced run of the real hard loop; statistics from the ring rows.
+
+    ``alongside``, if given, is called as the run starts and returns a function
+    called once the run has ended; what that returns is stored under
+    ``"alongside"`` (the ``concurrent`` mode's cyclictest on the other CPU).
+    """
     from nsbc_rt.rt.ring import FIELD_INDEX
     from nsbc_rt.service import control as cb
     from nsbc_rt.service.daemon import Daemon
@@ -348,6 +446,7 @@ def run_loop(config_path: Path, record, scale: float, duration_s: float,
     period_us = 1e6 / fs
     payload, ref_info = load_payload(daemon.config, record, scale, duration_s)
     counter = None
+    finish_alongside = alongside_result = None
     cpu: dict[str, dict] = {}
     try:
         if consumers:
@@ -361,6 +460,7 @@ def run_loop(config_path: Path, record, scale: float, duration_s: float,
             daemon.handle("load", payload)
             daemon.handle("arm", b"")
             daemon.handle("start", b"")
+        finish_alongside = alongside() if alongside is not None else None
         t_start = time.monotonic()
         marks: dict[str, tuple[float, dict[str, float]]] = {}
         pids = {name: proc.pid for name, proc in daemon.children.items()}
@@ -383,6 +483,7 @@ def run_loop(config_path: Path, record, scale: float, duration_s: float,
         while daemon.control.get(cb.C_STATE) == RAMP_DOWN:
             time.sleep(0.05)
         final_state = daemon.control.get(cb.C_STATE)
+        alongside_result = finish_alongside() if finish_alongside is not None else None
         time.sleep(1.5 if consumers else 0.1)  # last batches and chunks out
         rows, _, dropped = daemon.samples.read(0)
         words = {name: daemon.control.get(getattr(cb, name)) for name in
@@ -406,6 +507,8 @@ def run_loop(config_path: Path, record, scale: float, duration_s: float,
             telemetry["mcap_bytes"] = sum(p.stat().st_size for p in mcaps)
             telemetry["mcap_files"] = [p.name for p in mcaps]
     finally:
+        if finish_alongside is not None and alongside_result is None:
+            finish_alongside(cancel=True)
         if counter is not None:
             counter.close()
         daemon.stop()
@@ -427,7 +530,21 @@ def run_loop(config_path: Path, record, scale: float, duration_s: float,
               "cpu": cpu}
     if telemetry is not None:
         result["telemetry"] = telemetry
+    if alongside_result is not None:
+        result["alongside"] = alongside_result
     return result
+
+
+def _floor_kernel():
+    """A trivial compiled kernel on one array (the ``paced_floor`` diagnostic)."""
+    from numba import njit
+
+    @njit(nogil=True)
+    def touch(buffer):
+        buffer[0] = buffer[1] + 1.0
+        return buffer[0]
+
+    return touch
 
 
 def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int) -> dict:
@@ -436,9 +553,11 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
     Isolates what the paced loop's compute time is made of: the same RUNNING
     cycle (simulated plant, NSBC/LM1, rings) run hot, back to back; paced at
     the config's rate with the loop's Pacer (sleep, then spin), without and
-    with the loop's pre-warm (``[realtime] prewarm_ns``); and paced by a
+    with the loop's pre-warm (``[realtime] prewarm_ns``); paced by a
     busy-wait that never lets the vCPU idle (SCHED_OTHER, so RT throttling
-    does not stop it).  Not real-time itself; a diagnostic.
+    does not stop it); and, as the host's floor, a trivial one-array compiled
+    kernel paced like the loop (what any per-sample call costs here after a
+    sleep).  Not real-time itself; a diagnostic.
     """
     from nsbc_rt.config import load_config
     from nsbc_rt.control.design import design_from_config
@@ -469,8 +588,11 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
             loop.warm_up()
             loop._apply(Command.LOAD, State.LOADED, str(plan))
             loop.state = State.ARMED
+            touch = _floor_kernel()
+            scratch = np.zeros(8)
+            touch(scratch)
             for mode, priority in (("hot", 80), ("paced", 80), ("paced_prewarm", 80),
-                                   ("busy_wait", 0)):
+                                   ("busy_wait", 0), ("paced_floor", 80)):
                 loop._apply(Command.START, State.RUNNING, "")
                 settings = RtSettings(sched_fifo_priority=priority)
                 apply_rt_hygiene(settings)
@@ -488,6 +610,13 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
                         elif mode == "busy_wait":
                             while clock() < pacer.deadline_ns:
                                 pass
+                        elif mode == "paced_floor":  # the host's floor: a trivial kernel
+                            pacer.wait()
+                            start = clock()
+                            touch(scratch)
+                            times[i] = clock() - start
+                            pacer.finish_cycle()
+                            continue
                         start = clock()
                         loop.cycle(0, start)
                         times[i] = clock() - start
@@ -580,6 +709,10 @@ def _block(lines: list[str], label: str, entry: dict) -> None:
                  f"p99.9 {comp['p99.9_us']:.0f} us, max {comp['max_us']:.0f} us; miss runs "
                  f"{loop['miss_runs']} ({loop['miss_runs_after_a_long_cycle']} after a long "
                  f"cycle, {loop['miss_runs_after_a_late_wakeup']} after a late wake-up)")
+    if "mode" in entry:
+        m = entry["mode"]
+        lines.append(f"    cyclictest ran at the same time: loop on cpu {m['loop_cpu']}, "
+                     f"cyclictest on cpu {m['cyclictest_cpu']}")
     if "ratios" in entry:
         r = entry["ratios"]
         lines.append(f"    loop/cyclictest per deadline: p99 {r['p99']}, miss rate "
@@ -589,7 +722,8 @@ def _block(lines: list[str], label: str, entry: dict) -> None:
 
 def summarize(results: dict) -> str:
     lines = [f"# bench_loop {results['date']}  ({results['machine']})",
-             f"# {results['command']}", ""]
+             f"# {results['command']}",
+             f"# cyclictest mode: {results.get('cyclictest_mode')}", ""]
     lines.append(f"{'run':<36} {'deadlines':>9} {'p50':>8} {'p99':>8} {'p99.9':>9} "
                  f"{'max':>9} {'missed':>7} {'miss %':>7} {'stalls':>6}")
     for rate in results["rates"]:
@@ -615,7 +749,15 @@ def summarize(results: dict) -> str:
         lines.append(f"in-process HardLoop.cycle at {c['sample_rate_hz']:.0f} Hz ({c['samples']} "
                      "samples each): " + ", ".join(
                          f"{mode} p50 {c[mode]['p50_us']:.1f} / p99 {c[mode]['p99_us']:.1f} us"
-                         for mode in ("hot", "paced", "paced_prewarm", "busy_wait")))
+                         for mode in ("hot", "paced", "paced_prewarm", "busy_wait",
+                                      "paced_floor") if mode in c))
+    for when in ("host_before", "host_after"):
+        if when in results:
+            lines.append("")
+            lines.append(f"{when.replace('_', ' ')} (clock-reading spin, 5 us gaps): " + "; ".join(
+                f"{cpu} {v['gaps_over_20us_per_s']:.0f}/s over 20 us, "
+                f"{v['gaps_over_40us_per_s']:.0f}/s over 40 us, median {v['median_gap_us']} us, "
+                f"away {v['time_away_percent']} %" for cpu, v in results[when].items()))
     lines.append("")
     for name, phase in results["phases"].items():
         lines.append(f"phase {name}: {json.dumps(phase)}")
@@ -647,12 +789,19 @@ def main() -> int:
                         help="override [realtime] spin_ns of the loop runs")
     parser.add_argument("--cpu", type=int, default=None,
                         help="override [realtime] cpu of the loop runs (-1: no pinning)")
+    parser.add_argument("--cyclictest-mode", choices=("concurrent", "alternate"),
+                        default="concurrent",
+                        help="concurrent: cyclictest on the other CPU during each loop run "
+                             "(both see the same host); alternate: one after the other")
     parser.add_argument("--no-consumers", action="store_true",
                         help="skip the 5 kHz run with the telemetry and logger processes")
     parser.add_argument("--consumers-rate", type=float, default=5000.0)
     parser.add_argument("--cycle-samples", type=int, default=10000,
                         help="samples of the in-process cycle diagnostic at the first rate "
                              "(0: skip it)")
+    parser.add_argument("--host-probe-s", type=float, default=5.0,
+                        help="seconds per CPU of the host-interruption probe, before and "
+                             "after the runs")
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
     rates = [int(float(r)) for r in args.rates.split(",") if r]
@@ -660,6 +809,11 @@ def main() -> int:
         print("note: not root; SCHED_FIFO and mlockall need CAP_SYS_NICE / CAP_IPC_LOCK",
               file=sys.stderr)
     binary = None if args.no_cyclictest else cyclictest_path()
+    concurrent = binary is not None and args.cyclictest_mode == "concurrent"
+    if concurrent and len(os.sched_getaffinity(0)) < 2:
+        print("one CPU only: cyclictest runs before/after the loop (alternate mode)",
+              file=sys.stderr)
+        concurrent = False
     record = read_reference_record(args.record)
     results: dict = {
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
@@ -668,14 +822,40 @@ def main() -> int:
                    f"kernel {platform.release()}",
         "rt_runtime_us": Path("/proc/sys/kernel/sched_rt_runtime_us").read_text().strip(),
         "duration_s": args.duration, "priority": args.priority, "rates": rates,
+        "cyclictest_mode": ("concurrent" if concurrent else "alternate") if binary else None,
         "by_rate": {}, "phases": {}}
+    print("host probe ...", file=sys.stderr)
+    results["host_before"] = host_interruptions(args.host_probe_s)
     with tempfile.TemporaryDirectory(prefix="nsbc-bench-") as tmp:
         workdir = Path(tmp)
         for rate in rates:
             rounds = []
             for index in range(args.rounds):
                 entry: dict = {}
-                order = ["cyclictest", "loop"] if index % 2 == 0 else ["loop", "cyclictest"]
+                if concurrent:
+                    loop_cpu, ct_cpu = concurrent_cpus(args.cpu, index)
+                    tag = f"concurrent_{rate}_r{index + 1}"
+                    print(f"hard loop on cpu {loop_cpu} with cyclictest on cpu {ct_cpu}, at "
+                          f"{rate} Hz for {args.duration} s ...", file=sys.stderr)
+                    config = write_config(workdir, rate, args.priority, args.duration,
+                                          f"{rate}-r{index + 1}", args.prewarm_ns,
+                                          args.spin_ns, loop_cpu)
+
+                    def alongside(rate=rate, ct_cpu=ct_cpu, index=index):
+                        handle = start_cyclictest(binary, round(1e6 / rate), args.priority,
+                                                  args.duration, workdir, ct_cpu,
+                                                  f"-r{index + 1}")
+                        return lambda cancel=False: finish_cyclictest(handle, cancel)
+
+                    with Phase() as phase:
+                        entry["loop"] = run_loop(config, record, args.scale, args.duration,
+                                                 False, alongside)
+                    entry["cyclictest"] = entry["loop"].pop("alongside")
+                    entry["mode"] = {"cyclictest": "concurrent", "loop_cpu": loop_cpu,
+                                     "cyclictest_cpu": ct_cpu}
+                    results["phases"][tag] = phase.summary()
+                order = [] if concurrent else (
+                    ["cyclictest", "loop"] if index % 2 == 0 else ["loop", "cyclictest"])
                 for what in order:
                     tag = f"{what}_{rate}_r{index + 1}"
                     if what == "cyclictest" and binary:
@@ -718,6 +898,8 @@ def main() -> int:
                 results["cycle_cost"] = cycle_cost_in_process(config, record, args.scale,
                                                               args.cycle_samples)
             results["phases"]["cycle_cost"] = phase.summary()
+    print("host probe ...", file=sys.stderr)
+    results["host_after"] = host_interruptions(args.host_probe_s)
     print(summarize(results))
     if args.json:
         Path(args.json).write_text(json.dumps(_strip_raw(results), indent=1))
