@@ -38,14 +38,19 @@ deadlines ``L, L-T, L-2T, ...`` it covered (those are what a control loop that
 slept through them would have missed).  cyclictest's own per-wake-up numbers
 are reported too.
 
-Run (as root or with CAP_SYS_NICE and CAP_IPC_LOCK; ~6 min with the defaults)::
+Run (as root or with CAP_SYS_NICE and CAP_IPC_LOCK; ~5 min with the defaults)::
 
     python benchmarks/bench_loop.py [--duration 60] [--rates 1000,5000] [--priority 80]
                                     [--rounds 1] [--record PATH] [--scale 0.8] [--json OUT]
+                                    [--cyclictest-mode concurrent|alternate]
+    python benchmarks/bench_loop.py --cyclictest-pair 6 [--rates 1000]   # the control
 
-``--rounds N`` repeats each cyclictest/loop pair N times, alternating which goes
-first, and also reports all rounds pooled: on a VM whose noise drifts over
-minutes, that keeps one tool from getting all the quiet minutes.
+``--rounds N`` repeats each measurement N times (swapping the CPUs in the
+concurrent mode, which tool goes first in the alternate one) and also reports
+all rounds pooled.  ``--cyclictest-pair N`` runs only the concurrent mode's
+control: N 10 s windows of two cyclictest threads, one per CPU.  Before and
+after the runs a clock-reading spin on each CPU counts how often the host takes
+the vCPU away (:func:`host_interruptions`): the floor under every compute time.
 
 If ``cyclictest`` is missing it says how to install it (``apt-get install -y
 rt-tests``) and still runs the loop part.
@@ -273,6 +278,35 @@ def finish_cyclictest(handle: tuple, cancel: bool = False) -> dict | None:
                   histogram_overflows=overflows,
                   histogram={"latency_us": lat.tolist(), "count": counts.tolist()})
     return result
+
+
+def cyclictest_pair(binary: str, interval_us: int, priority: int, windows: int,
+                    window_s: int, workdir: Path) -> list[dict]:
+    """The control for the concurrent mode: cyclictest against cyclictest.
+
+    ``windows`` runs of ``window_s`` seconds, each with two cyclictest threads
+    pinned to the first two CPUs; per window, each thread's per-deadline p99
+    and miss rate.  If the two track each other from window to window while
+    the windows differ, side-by-side runs see the same host.
+    """
+    cpus = sorted(os.sched_getaffinity(0))[:2]
+    out = workdir / "cyclictest-pair.json"
+    cmd = [binary, "-m", "-q", "-t", "2", "-a", ",".join(map(str, cpus)), "--policy=fifo",
+           "-p", str(priority), "-i", str(interval_us), "-D", str(window_s),
+           "-h", str(HIST_MAX_US), f"--json={out}"]
+    rows = []
+    for _ in range(windows):
+        subprocess.run(cmd, capture_output=True, text=True, timeout=window_s + 60, check=True)
+        threads = json.loads(out.read_text())["thread"]
+        row = {}
+        for index, cpu in enumerate(cpus):
+            hist = threads[str(index)]["histogram"]
+            lat = np.array([int(k) for k in hist], dtype=np.float64)
+            counts = np.array([hist[k] for k in hist], dtype=np.int64)
+            stats = cyclictest_stats(lat, counts, interval_us)["per_deadline"]
+            row[f"cpu{cpu}"] = {"p99_us": stats["p99_us"], "miss_rate": stats["miss_rate"]}
+        rows.append(row)
+    return rows
 
 
 def run_cyclictest(binary: str, interval_us: int, priority: int, duration_s: int,
@@ -793,6 +827,9 @@ def main() -> int:
                         default="concurrent",
                         help="concurrent: cyclictest on the other CPU during each loop run "
                              "(both see the same host); alternate: one after the other")
+    parser.add_argument("--cyclictest-pair", type=int, default=0, metavar="N",
+                        help="only the control: N windows of 10 s of two cyclictest threads, "
+                             "one per CPU, at the first rate; then exit")
     parser.add_argument("--no-consumers", action="store_true",
                         help="skip the 5 kHz run with the telemetry and logger processes")
     parser.add_argument("--consumers-rate", type=float, default=5000.0)
@@ -814,6 +851,23 @@ def main() -> int:
         print("one CPU only: cyclictest runs before/after the loop (alternate mode)",
               file=sys.stderr)
         concurrent = False
+    if args.cyclictest_pair:
+        if binary is None or len(os.sched_getaffinity(0)) < 2:
+            print("--cyclictest-pair needs cyclictest and two CPUs", file=sys.stderr)
+            return 2
+        with tempfile.TemporaryDirectory(prefix="nsbc-bench-") as tmp:
+            rows = cyclictest_pair(binary, round(1e6 / rates[0]), args.priority,
+                                   args.cyclictest_pair, 10, Path(tmp))
+        print(f"# two cyclictest threads at {rates[0]} Hz, 10 s windows, per deadline")
+        for i, row in enumerate(rows):
+            (a, sa), (b, sb) = row.items()
+            ratio = _ratio(sa["miss_rate"], sb["miss_rate"])
+            print(f"window {i + 1}: {a} p99 {sa['p99_us']:7.0f} us, miss "
+                  f"{100 * sa['miss_rate']:6.3f} % | {b} p99 {sb['p99_us']:7.0f} us, miss "
+                  f"{100 * sb['miss_rate']:6.3f} % | miss-rate ratio {ratio}")
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1))
+        return 0
     record = read_reference_record(args.record)
     results: dict = {
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
