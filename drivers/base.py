@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import abc
 import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import metadata
 from types import TracebackType
 from typing import Any, ClassVar
@@ -57,6 +59,39 @@ ENTRY_POINT_GROUP = "nsbc_rt.drivers"
 #: backends that work without installed entry points; imported lazily
 BUILTIN_BACKENDS: dict[str, str] = {"sim": "drivers.sim.backend:SimPlantDriver",
                                     "can": "drivers.can.backend:CanDriver"}
+
+
+# --------------------------------------------------------------------------- compiled I/O
+@dataclass(frozen=True)
+class CompiledIo:
+    """A driver's ``read``/``write`` as one compiled kernel (see :meth:`Driver.compiled_io`).
+
+    Attributes
+    ----------
+    advance
+        numba-compiled ``advance(buffer, sample, drive_m)``: what ``write``
+        does for sample ``sample`` (hold u = ``drive_m`` [m], move on to the
+        next sample), after which ``measurement`` holds the next reading.
+    buffer
+        float64 array that ``advance`` works on (the driver's own state).
+    measurement
+        float64[MEASUREMENT_SIZE]: what ``read`` returns (layout ``MEAS_*``).
+    sample
+        The driver's current sample (the ``sample`` of the next ``advance``).
+    budget
+        How many samples ``advance`` may do from now before the driver needs
+        its Python side again (0: call ``write`` for the next one).
+    commit
+        ``commit(n, last_drive_m)``: tell the driver that ``advance`` did ``n``
+        samples, the last with ``last_drive_m``.
+    """
+
+    advance: Callable[..., None]
+    buffer: np.ndarray
+    measurement: np.ndarray
+    sample: Callable[[], int]
+    budget: Callable[[], int]
+    commit: Callable[[int, float], None]
 
 
 # --------------------------------------------------------------------------- the ABC
@@ -143,6 +178,18 @@ class Driver(abc.ABC):
         cold caches.  It must leave every observable state of the driver as it
         was.  The default does nothing.  Real-time: no allocation, no I/O.
         """
+
+    def compiled_io(self) -> CompiledIo | None:
+        """The driver's per-sample I/O as a compiled kernel, or None (the default).
+
+        A driver whose ``read``/``write`` are themselves a compiled kernel on
+        its own buffers (the simulated plant) may return a :class:`CompiledIo`;
+        the hard loop then runs whole stretches of RUNNING samples without the
+        interpreter (:mod:`nsbc_rt.rt.compiled_cycle`).  Drivers with real I/O
+        (CAN) return None and are called through ``read``/``write``.  Not per
+        sample: asked once per run.
+        """
+        return None
 
     def _close(self) -> None:  # noqa: B027 - optional hook, deliberately not abstract
         """Release the backend's resources; called once by :meth:`close`."""

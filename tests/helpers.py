@@ -42,12 +42,17 @@ def write_plan(path: Path, config, model: str = "LM1", scale: float = 1.0,
 
 def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 1.0,
                   samples_before: int = 50, kernel: str = "numba",
-                  prewarm: bool = False) -> tuple[dict, list[dict]]:
+                  prewarm: bool = False, compiled: bool = False,
+                  stop_at_sample: int | None = None) -> tuple[dict, list[dict]]:
     """Load, arm and start a short synthetic run in an in-process, unpaced HardLoop.
 
     Each cycle is called directly (no pacing); with ``prewarm`` the loop's
-    pre-warm runs before every cycle, as it does in the paced loop.  Returns
-    the ring's rows by field name and the events.
+    pre-warm runs before every cycle, as it does in the paced loop; with
+    ``compiled`` the RUNNING samples go through the compiled cycle in chunks
+    (``HardLoop.run_compiled_chunk``), when the driver offers it.  With
+    ``stop_at_sample`` a STOP command is posted once the run has played that
+    many reference samples (the next cycle handles it).  Returns the ring's
+    rows by field name and the events.
     """
     import json
 
@@ -70,6 +75,17 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
                     loop.prewarm()
                 loop.cycle(0, 0)
 
+            chunk = loop.chunk_cycles
+
+            def run_cycle() -> None:
+                if compiled and loop.state == State.RUNNING and loop._io is not None:
+                    # a chunk ends where the command is to be posted
+                    pending = stop_at_sample is not None and stop_at_sample > loop.k
+                    loop.chunk_cycles = min(chunk, stop_at_sample - loop.k) if pending else chunk
+                    loop.run_compiled_chunk(paced=False)
+                else:
+                    cycle()
+
             def command(code: Command, argument: str = "") -> None:
                 control._write_text(cb._ARG, argument)
                 control.words[cb.C_CMD_CODE] = int(code)
@@ -82,8 +98,14 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
             command(Command.LOAD, str(plan))
             command(Command.ARM)
             command(Command.START, json.dumps({"run_id": 1}))
+            if compiled:
+                assert loop._io is not None, "the driver offers no compiled I/O"
             while loop.state in (State.RUNNING, State.RAMP_DOWN):
-                cycle()
+                if stop_at_sample is not None and loop.k >= stop_at_sample:
+                    stop_at_sample = None
+                    control.words[cb.C_CMD_CODE] = int(Command.STOP)
+                    control.words[cb.C_CMD_SEQ] += 1
+                run_cycle()
             rows, _, dropped = samples.read(0)
             assert dropped == 0
             messages, _, _ = events.read(0)

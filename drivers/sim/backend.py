@@ -22,7 +22,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.base import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, MEASUREMENT_SIZE, Driver
+from drivers.base import (
+    MEAS_TABLE_ACCEL,
+    MEAS_TABLE_DISP,
+    MEASUREMENT_SIZE,
+    CompiledIo,
+    Driver,
+)
 from drivers.sim.faults import FaultInjector
 from drivers.sim.layout import (
     R_ACTUATOR_FORCE,
@@ -43,7 +49,7 @@ from drivers.sim.layout import (
     RS_Z2,
     STOREY_REPORTS,
 )
-from drivers.sim.plant import Plant
+from drivers.sim.plant import Plant, advance_numba
 from nsbc_rt.config import PlantConfig, SystemParams
 from nsbc_rt.errors import ConfigError
 
@@ -148,6 +154,25 @@ class SimPlantDriver(Driver):
         its recording and its faults are untouched.
         """
         self.plant.advance_shadow(self._last_drive)
+
+    def compiled_io(self) -> CompiledIo | None:
+        """The plant's compiled step as the loop's I/O, when ``write`` is nothing more.
+
+        None with injected faults, with a recording (``record_samples > 0``)
+        or with the Python kernel: their per-sample work is Python.  Not per
+        sample.
+        """
+        plant = self.plant
+        if self.faults is not None or self.record_capacity > 0 or plant.kernel != "numba":
+            return None
+        return CompiledIo(advance=advance_numba, buffer=plant.buffer,
+                          measurement=self._measurement, sample=lambda: plant.sample_index,
+                          budget=plant.compiled_budget, commit=self._commit_compiled)
+
+    def _commit_compiled(self, samples: int, last_drive_m: float) -> None:
+        """``samples`` were advanced by the compiled kernel (not per sample)."""
+        self.plant.sample_index += int(samples)
+        self._last_drive = float(last_drive_m)
 
     def mark_run_start(self) -> None:
         """A run starts at the current sample: time the faults from here (if any).

@@ -536,6 +536,16 @@ class Plant:
         if self._python:
             self._list[self._noise_slice] = self._noise.tolist()
 
+    @property
+    def buffer(self) -> np.ndarray:
+        """The flat float64 buffer :func:`advance_numba` steps (parameters, state, outputs)."""
+        return self._buf
+
+    def compiled_budget(self) -> int:
+        """Samples :func:`advance_numba` may step from now before :meth:`advance` must
+        refill the noise block in Python (0: the next one needs it).  Not per sample."""
+        return NOISE_ROWS - 1 - self.sample_index % NOISE_ROWS
+
     def advance_shadow(self, drive_m: float) -> None:
         """Advance a scratch copy of the plant by one sample; the plant is untouched.
 

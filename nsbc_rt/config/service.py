@@ -19,6 +19,12 @@ class RealtimeConfig:
     half a period) and runs the cycle's kernels on scratch copies of their
     state, so that the real cycle after the deadline finds its code and data in
     the caches; 0 turns it off (see docs/BENCHMARKS.md (c)).
+
+    ``compiled_cycle``: with a driver that offers its I/O as a compiled kernel
+    (the simulated plant), run the RUNNING samples, and the waits before them,
+    inside one compiled function (:mod:`nsbc_rt.rt.compiled_cycle`); the
+    pre-warm is then not needed and not done.  False: every sample goes
+    through the Python cycle.
     """
 
     sched_fifo_priority: int = 80
@@ -28,6 +34,7 @@ class RealtimeConfig:
     freeze_gc: bool = True
     spin_ns: int = 20_000
     prewarm_ns: int = 80_000
+    compiled_cycle: bool = True
 
     @property
     def settings(self):
@@ -84,6 +91,7 @@ def parse_realtime(rt: Section) -> RealtimeConfig:
         freeze_gc=rt.boolean("freeze_gc", True),
         spin_ns=rt.integer("spin_ns", 20_000, minimum=0),
         prewarm_ns=rt.integer("prewarm_ns", 80_000, minimum=0),
+        compiled_cycle=rt.boolean("compiled_cycle", True),
     )
     if realtime.sched_fifo_priority > 99:
         raise rt.error("sched_fifo_priority", "must be 0 (off) or 1-99")

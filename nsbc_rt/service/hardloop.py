@@ -26,9 +26,17 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from drivers.base import MEAS_SAMPLE, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, Driver, open_driver
+from drivers.base import (
+    MEAS_SAMPLE,
+    MEAS_TABLE_ACCEL,
+    MEAS_TABLE_DISP,
+    CompiledIo,
+    Driver,
+    open_driver,
+)
 from nsbc_rt.config import Config, load_config
 from nsbc_rt.errors import NsbcError
+from nsbc_rt.rt import compiled_cycle as cc
 from nsbc_rt.rt.controller import NsbcController
 from nsbc_rt.rt.cycle import (
     finish_sample,
@@ -112,6 +120,16 @@ class HardLoop:
         self._shadow_rows = np.zeros((2, N_FIELDS))
         self._shadow_header = np.zeros_like(samples.header)
         self._shadow_words = np.zeros_like(control.words)
+        # the compiled RUNNING cycle (nsbc_rt.rt.compiled_cycle): its state arrays
+        self.compiled = bool(config.realtime.compiled_cycle) and kernel == "numba"
+        self.chunk_cycles = max(1, round(0.02 * self.fs))  # back to Python every 20 ms
+        self._io: CompiledIo | None = None
+        self._pacer_state = np.zeros(cc.PACER_SIZE, dtype=np.int64)
+        self._int_state = np.zeros(cc.INT_STATE_SIZE, dtype=np.int64)
+        self._float_state = np.zeros(cc.FLOAT_STATE_SIZE)
+        self._chunk_result = np.zeros(cc.RESULT_SIZE)
+        self._timespec = np.zeros(2, dtype=np.int64)
+        self.sigterm = False
 
     def warm_up(self) -> None:
         """Compile or load every numba kernel before the first paced cycle."""
@@ -128,6 +146,14 @@ class HardLoop:
         self._finish_sample(np.zeros((2, self.row.shape[0])), np.zeros_like(self._ring_header),
                             np.zeros_like(self.row), np.zeros_like(self._words), self.fs,
                             0, 0.0, 0.0, 0.0, 0, 0, 0, 0)
+        io = self.driver.compiled_io() if self.compiled and first_model is not None else None
+        if io is not None:  # compile (or load) the compiled cycle for this driver; runs nothing
+            cc.running_chunk(0, False, np.zeros_like(self._pacer_state), 0, io.advance,
+                             io.buffer, io.measurement, *arrays, np.zeros((3, 1)),
+                             np.zeros_like(self._int_state), np.zeros_like(self._float_state),
+                             np.zeros_like(self.row), np.zeros((2, self.row.shape[0])),
+                             np.zeros_like(self._ring_header), np.zeros_like(self._words),
+                             self.fs, np.zeros_like(self._chunk_result), self._timespec)
         self.supervisor.check(0.0, 0.0, 0.0, 0.0, 0.0, True, 0)
         self.supervisor.reset()
         self.ramp.start(0.0, 0.0)
@@ -210,6 +236,8 @@ class HardLoop:
             self.control.words[cb.C_FAULT_FLAGS] = 0
             self.pacer.overruns = self.pacer.missed = 0
             self.driver.mark_run_start()  # this cycle's reading is the run's sample 0
+            self._io = (self.driver.compiled_io()
+                        if self.compiled and not self.hardware_paced else None)
             self.emit("run_start", sample_rate_hz=self.fs, samples_planned=self.n_reference,
                       **self.run_info)
             self._set_state(target)
@@ -295,16 +323,10 @@ class HardLoop:
         state = self.state
         drive = 0.0
         if state == State.RUNNING:
-            k = self.k
-            drive, flags = self._running_step(*self._step_arrays, self.reference, k,
+            drive, flags = self._running_step(*self._step_arrays, self.reference, self.k,
                                               table_accel, table_disp, new_reading,
                                               self.pacer.consecutive_overruns, row)
-            self.k = k + 1
-            if flags:
-                self._begin_ramp(flags, reason="fault")
-                drive = self.ramp.step()
-            elif self.k >= self.n_reference:
-                self._begin_ramp(0, reason="end of reference")
+            drive = self._after_step(drive, flags)
         elif state == State.RAMP_DOWN:
             drive = self.ramp.step()
             flags = self.supervisor.check(table_accel, table_disp, drive, 0.0, 0.0,
@@ -319,14 +341,108 @@ class HardLoop:
                 self._end_run()
         else:
             row[_F["fault_flags"]] = 0.0
+        self._write_and_push(state, drive, table_accel, table_disp, latency_ns, start_ns)
+
+    def _after_step(self, drive: float, flags: int) -> float:
+        """Count a RUNNING sample; on a fault or at the reference's end, start the ramp.
+
+        Returns the drive to write.  Real-time unless a ramp starts (then it
+        emits events, as every state change does).
+        """
+        self.k += 1
+        if flags:
+            self._begin_ramp(flags, reason="fault")
+            return self.ramp.step()
+        if self.k >= self.n_reference:
+            self._begin_ramp(0, reason="end of reference")
+        return drive
+
+    def _write_and_push(self, state: State, drive: float, table_accel: float,
+                        table_disp: float, latency_ns: int, start_ns: int) -> None:
+        """Write the drive, push the sample's row, note its compute time.
+
+        Real-time: no allocation but Python floats, no I/O but the driver.
+        """
         self.driver.write(drive)
         self.prev_drive = self.last_drive
         self.last_drive = drive
         pacer = self.pacer
-        self._finish_sample(self._ring_rows, self._ring_header, row, self._words, self.fs,
+        self._finish_sample(self._ring_rows, self._ring_header, self.row, self._words, self.fs,
                             int(state), table_accel, table_disp, drive, latency_ns,
                             pacer.overruns, pacer.missed, self.k)
-        row[_COMPUTE] = (time.monotonic_ns() - start_ns) * 1e-3
+        self.row[_COMPUTE] = (time.monotonic_ns() - start_ns) * 1e-3
+
+    def _close_cycle(self) -> None:
+        """Advance the pacer; record the longest run of overruns.  Real-time."""
+        if self.pacer.finish_cycle() and self.pacer.consecutive_overruns >= 1:
+            self.control.words[cb.C_MAX_CONSECUTIVE_OVERRUNS] = max(
+                self.control.words[cb.C_MAX_CONSECUTIVE_OVERRUNS],
+                self.pacer.consecutive_overruns)
+
+    def run_compiled_chunk(self, paced: bool = True) -> None:
+        """Up to ``chunk_cycles`` RUNNING samples in compiled code, then what Python must do.
+
+        ``paced=False`` (tests) runs them back to back and leaves the pacer alone,
+        as calling :meth:`cycle` directly does.
+
+        Real-time: the loop's state goes into and out of small preallocated
+        arrays; the samples themselves run in
+        :func:`~nsbc_rt.rt.compiled_cycle.running_chunk`.  A pending command, a
+        fault, the reference's end and the driver's own Python work (its budget
+        runs out) are handled here in the Python cycle, the same as without the
+        compiled cycle.
+        """
+        io = self._io
+        budget = min(self.chunk_cycles, io.budget(), self.n_reference - self.k)
+        if budget <= 0:  # the driver needs its Python side for this sample
+            latency = self.pacer.wait() if paced else 0
+            self.cycle(latency, time.monotonic_ns())
+            if paced:
+                self._close_cycle()
+            return
+        pacer, ps = self.pacer, self._pacer_state
+        ps[cc.P_DEADLINE] = pacer.deadline_ns
+        ps[cc.P_PERIOD] = pacer.period_ns
+        ps[cc.P_SPIN] = pacer.spin_ns
+        ps[cc.P_CYCLES] = pacer.cycles
+        ps[cc.P_MISSED] = pacer.missed
+        ps[cc.P_OVERRUNS] = pacer.overruns
+        ps[cc.P_CONSECUTIVE] = pacer.consecutive_overruns
+        ints, floats = self._int_state, self._float_state
+        ints[cc.I_K] = self.k
+        ints[cc.I_N_REFERENCE] = self.n_reference
+        ints[cc.I_DRIVER_SAMPLE] = io.sample()
+        floats[cc.F_LAST_READING] = self.last_reading
+        floats[cc.F_LAST_DRIVE] = self.last_drive
+        floats[cc.F_PREV_DRIVE] = self.prev_drive
+        code, done = cc.running_chunk(budget, paced, ps, self.seen_seq, io.advance, io.buffer,
+                                      io.measurement, *self._step_arrays, self.reference,
+                                      ints, floats, self.row, self._ring_rows,
+                                      self._ring_header, self._words, self.fs,
+                                      self._chunk_result, self._timespec)
+        pacer.deadline_ns = int(ps[cc.P_DEADLINE])
+        pacer.cycles = int(ps[cc.P_CYCLES])
+        pacer.missed = int(ps[cc.P_MISSED])
+        pacer.overruns = int(ps[cc.P_OVERRUNS])
+        pacer.consecutive_overruns = int(ps[cc.P_CONSECUTIVE])
+        self.k = int(ints[cc.I_K])
+        self.last_reading = float(floats[cc.F_LAST_READING])
+        self.last_drive = float(floats[cc.F_LAST_DRIVE])
+        self.prev_drive = float(floats[cc.F_PREV_DRIVE])
+        if done:
+            io.commit(done, self.last_drive)
+        result = self._chunk_result
+        if code == cc.CHUNK_COMMAND:  # waited, not started: the Python cycle runs it
+            self.cycle(int(result[cc.R_LATENCY]), int(result[cc.R_START]))
+            if paced:
+                self._close_cycle()
+        elif code == cc.CHUNK_TAIL:  # stepped: finish it here (ramp, write, push)
+            drive = self._after_step(float(result[cc.R_DRIVE]), int(result[cc.R_FLAGS]))
+            self._write_and_push(State.RUNNING, drive, float(result[cc.R_TABLE_ACCEL]),
+                                 float(result[cc.R_TABLE_DISP]), int(result[cc.R_LATENCY]),
+                                 int(result[cc.R_START]))
+            if paced:
+                self._close_cycle()
 
     def run(self, stop_after: float | None = None) -> None:
         """Cycle until SHUTDOWN (and any ramp) is done."""
@@ -335,15 +451,20 @@ class HardLoop:
         deadline = None if stop_after is None else time.monotonic() + stop_after
         prewarm = self.prewarm_ns if paced else 0
         while True:
-            if prewarm:
-                self.pacer.sleep_before(prewarm)
-                self.prewarm()
-            latency = self.pacer.wait() if paced else 0
-            self.cycle(latency, time.monotonic_ns())
-            if self.pacer.finish_cycle() and self.pacer.consecutive_overruns >= 1:
-                self.control.words[cb.C_MAX_CONSECUTIVE_OVERRUNS] = max(
-                    self.control.words[cb.C_MAX_CONSECUTIVE_OVERRUNS],
-                    self.pacer.consecutive_overruns)
+            if self.sigterm:  # SIGTERM (main): ramp down if running, then leave
+                self.sigterm = False
+                self.shutdown = True
+                if self.state == State.RUNNING:
+                    self._begin_ramp(0, reason="SIGTERM")
+            if self._io is not None and self.state == State.RUNNING and paced:
+                self.run_compiled_chunk()
+            else:
+                if prewarm:
+                    self.pacer.sleep_before(prewarm)
+                    self.prewarm()
+                latency = self.pacer.wait() if paced else 0
+                self.cycle(latency, time.monotonic_ns())
+                self._close_cycle()
             if self.shutdown and self.state not in (State.RUNNING, State.RAMP_DOWN):
                 return
             if deadline is not None and time.monotonic() > deadline:
@@ -376,10 +497,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         loop = HardLoop(config, driver, samples, events, control)
         loop.warm_up()
 
-        def on_term(signum, frame):  # SIGTERM: ramp down (if running), then leave
-            loop.shutdown = True
-            if loop.state == State.RUNNING:
-                loop._begin_ramp(0, reason="SIGTERM")
+        def on_term(signum, frame):  # SIGTERM: the loop ramps down (if running), then leaves
+            loop.sigterm = True
 
         signal.signal(signal.SIGTERM, on_term)
         warnings = apply_rt_hygiene(config.realtime.settings)
