@@ -21,6 +21,7 @@ from helpers import run_hard_loop
 from drivers.base import open_driver
 from nsbc_rt.config import FaultInjection, load_config
 from nsbc_rt.rt import compiled_cycle as cc
+from nsbc_rt.rt import cycle
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_CONFIG = REPO / "configs" / "paper-sim.toml"
@@ -55,6 +56,9 @@ def test_whole_run_matches_the_python_cycle_bit_for_bit(tmp_path):
     assert rows["sample"].size > 4000
     assert [e["type"] for e in events].count("run_end") == 1
     assert np.count_nonzero(rows["fault_flags"]) == 0
+    # the chunk calls the very kernels the Python cycle calls, with the same types
+    assert len(cycle.running_step.signatures) == 1
+    assert len(cycle.finish_sample.signatures) == 1
 
 
 def test_a_supervisor_fault_is_handed_back_at_the_same_sample(tmp_path):

@@ -29,6 +29,11 @@ call (:class:`~nsbc_rt.service.hardloop.HardLoop` does that).
 Real-time: no allocation, no exceptions, no I/O but the driver's kernel and
 the clock; the only system calls are ``clock_gettime`` and
 ``clock_nanosleep``.
+
+``running_chunk`` takes the driver's kernel as an argument, and numba does not
+cache a function specialised on another compiled function: each hard-loop
+process compiles it once in ``HardLoop.warm_up`` (about 2 s on this VM),
+before it reports ready.  The kernels it calls are cached as usual.
 """
 
 from __future__ import annotations
@@ -127,6 +132,7 @@ def running_chunk(max_cycles, paced, pacer, seen_seq, advance, io_buffer, measur
     """
     period = pacer[P_PERIOD]
     spin = pacer[P_SPIN]
+    running = np.int64(_RUNNING)  # not a literal: finish_sample keeps its one signature
     for done in range(max_cycles):
         deadline = pacer[P_DEADLINE]
         now = monotonic_ns(timespec)
@@ -166,7 +172,7 @@ def running_chunk(max_cycles, paced, pacer, seen_seq, advance, io_buffer, measur
         int_state[I_DRIVER_SAMPLE] += 1
         float_state[F_PREV_DRIVE] = float_state[F_LAST_DRIVE]
         float_state[F_LAST_DRIVE] = drive
-        finish_sample(ring_rows, ring_header, row, words, sample_rate_hz, _RUNNING,
+        finish_sample(ring_rows, ring_header, row, words, sample_rate_hz, running,
                       table_accel, table_disp, drive, latency, pacer[P_OVERRUNS],
                       pacer[P_MISSED], k + 1)
         now = monotonic_ns(timespec)

@@ -2,7 +2,11 @@
 
 This process does nothing else.  It is paced by absolute deadlines
 (:class:`~nsbc_rt.rt.loop.Pacer`) or, for a hardware-paced driver, by the
-driver's blocking ``read()``.  Commands arrive through the
+driver's blocking ``read()``.  With a driver whose I/O is a compiled kernel
+(the simulated plant) and ``[realtime] compiled_cycle`` on, RUNNING samples
+run in compiled stretches of 20 ms, waits included
+(:mod:`nsbc_rt.rt.compiled_cycle`); everything else goes through
+:meth:`HardLoop.cycle`.  Commands arrive through the
 :class:`~nsbc_rt.service.control.ControlBlock` (one integer compare per
 sample); every sample goes into the :class:`~nsbc_rt.rt.ring.SampleRing`;
 rare events (state changes, faults) go into the
