@@ -239,10 +239,8 @@ class Daemon:
                     proc.wait(timeout=10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
-        for queryable in self.queryables:
-            queryable.undeclare()
-        if self.session is not None:
-            close_session(self.session)
+        if self.session is not None:  # undeclares and close bounded, even if zenoh blocks
+            close_session(self.session, undeclare=self.queryables)
         for shared in (self.samples, self.events, self.control):
             if shared is not None:
                 shared.close()

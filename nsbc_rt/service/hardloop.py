@@ -399,6 +399,9 @@ class HardLoop:
         io = self._io
         budget = min(self.chunk_cycles, io.budget(), self.n_reference - self.k)
         if budget <= 0:  # the driver needs its Python side for this sample
+            if paced and self.prewarm_ns:
+                self.pacer.sleep_before(self.prewarm_ns)
+                self.prewarm()
             latency = self.pacer.wait() if paced else 0
             self.cycle(latency, time.monotonic_ns())
             if paced:

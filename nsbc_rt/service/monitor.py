@@ -421,12 +421,7 @@ def run_monitor(daemon_config: Any, *, duration_s: float | None = None, once: bo
         if tty and not once:
             stream.write("\x1b[?25h")
             stream.flush()
-        for sub in subscribers:
-            try:
-                sub.undeclare()
-            except zenoh.ZError:
-                pass
-        close_session(session)
+        close_session(session, undeclare=subscribers)  # bounded, even if zenoh blocks
 
 
 def _once(state: MonitorState, stream: TextIO, rig: str, endpoint: str, ascii_only: bool,

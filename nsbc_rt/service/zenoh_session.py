@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import zenoh
@@ -32,7 +32,8 @@ import zenoh
 CLOSE_TIMEOUT_S = 3.0
 
 
-def close_session(session: Any, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
+def close_session(session: Any, timeout_s: float = CLOSE_TIMEOUT_S,
+                  undeclare: Sequence[Any] = ()) -> bool:
     """Close a Zenoh session, waiting at most ``timeout_s``.
 
     The close runs on a daemon thread; if zenoh has not returned in time the
@@ -45,7 +46,10 @@ def close_session(session: Any, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
     session
         A :class:`zenoh.Session` (or anything with ``close()``).
     timeout_s
-        Longest wait [s].
+        Longest wait [s], for the undeclares and the close together.
+    undeclare
+        Subscribers, publishers or queryables to undeclare first, on the same
+        thread (an undeclare can block like a close).
 
     Returns
     -------
@@ -55,6 +59,11 @@ def close_session(session: Any, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
     closed = threading.Event()
 
     def closer() -> None:
+        for entity in undeclare:
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass
         try:
             session.close()
         except zenoh.ZError:
