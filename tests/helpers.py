@@ -69,6 +69,8 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
     try:
         with open_configured_driver(config) as driver:
             loop = HardLoop(config, driver, samples, events, control, kernel=kernel)
+            if compiled:
+                loop.warm_up()  # as the hard-loop process does before it reports ready
 
             def cycle() -> None:
                 if prewarm:
@@ -99,7 +101,11 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
             command(Command.ARM)
             command(Command.START, json.dumps({"run_id": 1}))
             if compiled:
+                from nsbc_rt.rt.compiled_cycle import running_chunk
+
                 assert loop._io is not None, "the driver offers no compiled I/O"
+                # warm-up compiled the chunk for exactly these types: no dispatch per call
+                assert loop._chunk_call is not running_chunk
             while loop.state in (State.RUNNING, State.RAMP_DOWN):
                 if stop_at_sample is not None and loop.k >= stop_at_sample:
                     stop_at_sample = None

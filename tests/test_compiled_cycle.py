@@ -19,6 +19,7 @@ import pytest
 from helpers import run_hard_loop
 
 from drivers.base import open_driver
+from drivers.sim.layout import NOISE_ROWS
 from nsbc_rt.config import FaultInjection, load_config
 from nsbc_rt.rt import compiled_cycle as cc
 from nsbc_rt.rt import cycle
@@ -95,7 +96,7 @@ def test_sim_driver_offers_compiled_io_only_when_write_is_the_kernel():
 
 
 def test_compiled_advance_equals_write(tmp_path):
-    """The kernel plus commit does what ``write`` does, up to the budget's end."""
+    """The kernel plus commit does what ``write`` does, across a noise refill."""
     config = load_config(PAPER_CONFIG)
     kwargs = {"system": config.system, "plant": config.plant,
               "sample_rate_hz": config.sample_rate_hz}
@@ -109,8 +110,16 @@ def test_compiled_advance_equals_write(tmp_path):
             io.advance(io.buffer, io.sample() + k, float(drive))
         io.commit(n, float(drives[-1]))
         np.testing.assert_array_equal(plain.read(), fast.read())
-        assert io.budget() == 0 and fast.plant.sample_index == plain.plant.sample_index
-        plain.write(0.0)  # the sample that needs the Python side: both through write
+        assert fast.plant.sample_index == plain.plant.sample_index
+        # the next sample refills the noise: budget() does that first, then the
+        # kernel may go on for a whole block
+        assert io.budget() == NOISE_ROWS
+        for k in range(3):
+            plain.write(0.002 * k)
+            io.advance(io.buffer, io.sample() + k, 0.002 * k)
+        io.commit(3, 0.004)
+        np.testing.assert_array_equal(plain.read(), fast.read())
+        plain.write(0.0)  # and write goes on from there without refilling twice
         fast.write(0.0)
         np.testing.assert_array_equal(plain.read(), fast.read())
 

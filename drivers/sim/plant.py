@@ -518,6 +518,7 @@ class Plant:
         self._rng = np.random.default_rng(self.config.seed)
         self._buf[self._n_params:] = 0.0
         self.sample_index = 0
+        self._prefilled_for = -1  # the sample whose noise refill compiled_budget() did
         self._rng.standard_normal(out=self._noise)
         if self._python:
             self._list = self._buf.tolist()
@@ -542,9 +543,20 @@ class Plant:
         return self._buf
 
     def compiled_budget(self) -> int:
-        """Samples :func:`advance_numba` may step from now before :meth:`advance` must
-        refill the noise block in Python (0: the next one needs it).  Not per sample."""
-        return NOISE_ROWS - 1 - self.sample_index % NOISE_ROWS
+        """Samples :func:`advance_numba` may step from now on its own.
+
+        If the next sample is one that refills the noise block (every
+        ``NOISE_ROWS``), the refill is done here first, as :meth:`advance`
+        would do it (same values, same order); then the budget runs to the
+        next refill.  Not per sample: between compiled stretches.
+        """
+        sample = self.sample_index
+        if (sample + 1) % NOISE_ROWS == 0:
+            if self._prefilled_for != sample:
+                self._refill_noise()
+                self._prefilled_for = sample
+            return NOISE_ROWS
+        return NOISE_ROWS - 1 - sample % NOISE_ROWS
 
     def advance_shadow(self, drive_m: float) -> None:
         """Advance a scratch copy of the plant by one sample; the plant is untouched.
@@ -571,7 +583,7 @@ class Plant:
         Python reference creates float objects only.
         """
         sample = self.sample_index
-        if (sample + 1) % NOISE_ROWS == 0:
+        if (sample + 1) % NOISE_ROWS == 0 and self._prefilled_for != sample:
             self._refill_noise()
         if self._python:
             advance_python(self._list, sample, float(drive_m))

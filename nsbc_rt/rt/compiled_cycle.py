@@ -19,8 +19,9 @@ It hands back to Python, before doing anything Python must do, when:
   not started; Python runs it (``HardLoop.cycle``), command first;
 * the step tripped a fault or played the last reference sample
   (``CHUNK_TAIL``): Python finishes that cycle (ramp start, write, push);
-* ``max_cycles`` are done (``CHUNK_DONE``): Python checks signals, the
-  driver's budget (the sim plant refills its noise in Python) and goes on.
+* ``max_cycles`` are done (``CHUNK_DONE``): Python checks signals, asks the
+  driver for its next budget (the sim plant refills its noise block there,
+  between samples) and goes on.
 
 The state that Python keeps in attributes travels in three small arrays, laid
 out by the ``P_*``, ``I_*`` and ``F_*`` constants, copied in and out once per

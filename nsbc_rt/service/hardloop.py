@@ -4,7 +4,7 @@ This process does nothing else.  It is paced by absolute deadlines
 (:class:`~nsbc_rt.rt.loop.Pacer`) or, for a hardware-paced driver, by the
 driver's blocking ``read()``.  With a driver whose I/O is a compiled kernel
 (the simulated plant) and ``[realtime] compiled_cycle`` on, RUNNING samples
-run in compiled stretches of 20 ms, waits included
+run in compiled stretches of up to 60 ms, waits included
 (:mod:`nsbc_rt.rt.compiled_cycle`); everything else goes through
 :meth:`HardLoop.cycle`.  Commands arrive through the
 :class:`~nsbc_rt.service.control.ControlBlock` (one integer compare per
@@ -126,8 +126,9 @@ class HardLoop:
         self._shadow_words = np.zeros_like(control.words)
         # the compiled RUNNING cycle (nsbc_rt.rt.compiled_cycle): its state arrays
         self.compiled = bool(config.realtime.compiled_cycle) and kernel == "numba"
-        self.chunk_cycles = max(1, round(0.02 * self.fs))  # back to Python every 20 ms
+        self.chunk_cycles = max(1, round(0.06 * self.fs))  # back to Python every 60 ms at most
         self._io: CompiledIo | None = None
+        self._chunk_call = None
         self._pacer_state = np.zeros(cc.PACER_SIZE, dtype=np.int64)
         self._int_state = np.zeros(cc.INT_STATE_SIZE, dtype=np.int64)
         self._float_state = np.zeros(cc.FLOAT_STATE_SIZE)
@@ -242,6 +243,7 @@ class HardLoop:
             self.driver.mark_run_start()  # this cycle's reading is the run's sample 0
             self._io = (self.driver.compiled_io()
                         if self.compiled and not self.hardware_paced else None)
+            self._chunk_call = self._bind_chunk() if self._io is not None else None
             self.emit("run_start", sample_rate_hz=self.fs, samples_planned=self.n_reference,
                       **self.run_info)
             self._set_state(target)
@@ -383,6 +385,26 @@ class HardLoop:
                 self.control.words[cb.C_MAX_CONSECUTIVE_OVERRUNS],
                 self.pacer.consecutive_overruns)
 
+    def _bind_chunk(self):
+        """The compiled chunk for this run's argument types, resolved once.
+
+        numba's dispatcher types every argument on every call; for the
+        driver's kernel (a compiled function as an argument) that alone takes
+        ~13 us hot and several times that cold, between two samples.  The
+        types do not change during a run, so the overload is looked up here,
+        at START, and its entry point is called directly; if there is none
+        for these types (no warm-up), the dispatcher is used.  Not per sample.
+        """
+        from numba import typeof
+
+        io = self._io
+        args = (0, True, self._pacer_state, self.seen_seq, io.advance, io.buffer,
+                io.measurement, *self._step_arrays, self.reference, self._int_state,
+                self._float_state, self.row, self._ring_rows, self._ring_header, self._words,
+                self.fs, self._chunk_result, self._timespec)
+        overload = cc.running_chunk.overloads.get(tuple(typeof(a) for a in args))
+        return cc.running_chunk if overload is None else overload.entry_point
+
     def run_compiled_chunk(self, paced: bool = True) -> None:
         """Up to ``chunk_cycles`` RUNNING samples in compiled code, then what Python must do.
 
@@ -422,7 +444,7 @@ class HardLoop:
         floats[cc.F_LAST_READING] = self.last_reading
         floats[cc.F_LAST_DRIVE] = self.last_drive
         floats[cc.F_PREV_DRIVE] = self.prev_drive
-        code, done = cc.running_chunk(budget, paced, ps, self.seen_seq, io.advance, io.buffer,
+        code, done = self._chunk_call(budget, paced, ps, self.seen_seq, io.advance, io.buffer,
                                       io.measurement, *self._step_arrays, self.reference,
                                       ints, floats, self.row, self._ring_rows,
                                       self._ring_header, self._words, self.fs,
