@@ -364,6 +364,7 @@ def run_monitor(daemon_config: Any, *, duration_s: float | None = None, once: bo
     from nsbc_rt.errors import ConfigError
 
     rig = getattr(daemon_config, "rig", "?")
+    restore = _no_restore
     try:
         keys = key_expressions(rig)
         config = zc.client_config_for(daemon_config)
@@ -396,9 +397,11 @@ def run_monitor(daemon_config: Any, *, duration_s: float | None = None, once: bo
             return _once(state, stream, rig, endpoint, ascii_only, start, timeout_s, window_s)
         period = 1.0 / refresh_hz if tty else PIPE_REFRESH_S
         next_draw = start
+        stop = threading.Event()
+        restore = _stop_on_signals(stop)
         if tty:
             stream.write("\x1b[?25l")  # hide the cursor while redrawing
-        while duration_s is None or time.monotonic() - start < duration_s:
+        while (duration_s is None or time.monotonic() - start < duration_s) and not stop.is_set():
             now = time.monotonic()
             if now >= next_draw:
                 text = render(state.snapshot(), rig=rig, endpoint=endpoint,
@@ -413,15 +416,41 @@ def run_monitor(daemon_config: Any, *, duration_s: float | None = None, once: bo
             wait = next_draw - time.monotonic()
             if duration_s is not None:
                 wait = min(wait, duration_s - (time.monotonic() - start))
-            time.sleep(max(0.0, min(wait, 0.1)))
+            stop.wait(max(0.0, min(wait, 0.1)))
         return 0
     except KeyboardInterrupt:
         return 0
     finally:
+        restore()
         if tty and not once:
             stream.write("\x1b[?25h")
             stream.flush()
         close_session(session, undeclare=subscribers)  # bounded, even if zenoh blocks
+
+
+def _no_restore() -> None:
+    """Nothing to restore (no signal handler was installed)."""
+
+
+def _stop_on_signals(stop: threading.Event):
+    """Set ``stop`` on SIGINT and SIGTERM (main thread only); return a restorer.
+
+    The view then leaves its loop by itself, rather than by a
+    KeyboardInterrupt raised wherever the main thread happens to be (or
+    never, if a library has taken SIGINT over).
+    """
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        return _no_restore
+    previous = {sig: signal.signal(sig, lambda signum, frame: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    return restore
 
 
 def _once(state: MonitorState, stream: TextIO, rig: str, endpoint: str, ascii_only: bool,
