@@ -299,6 +299,12 @@ def test_hil_daemon_killed_the_gateway_watchdog_takes_the_table_to_zero(rig, kob
                 time.sleep(0.3)
             while listener.recv(timeout=0) is not None:
                 pass
+            while True:  # kill while the table is well away from zero, not at a crossing
+                msg = listener.recv(timeout=1)
+                if (msg is not None and msg.arbitration_id == 0x081 and abs(int.from_bytes(
+                        msg.data[:4], "little", signed=True)) * 1e-8 > 0.005):
+                    break
+                assert time.monotonic() < deadline, "the table never moved 5 mm"
             for pid in [rig.daemon.pid, *rig.daemon_children]:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
@@ -323,7 +329,7 @@ def test_hil_daemon_killed_the_gateway_watchdog_takes_the_table_to_zero(rig, kob
     print(f"\nSIGKILL: gateway fault frame after {fault_at:.3f} s; table at "
           f"{1000 * moving:.1f} mm, {1000 * np.abs(values[-100:]).max():.3f} mm 12 s later")
     assert fault_at is not None and fault_at < can_config.gateway_watchdog_s + 1.0
-    assert moving > 0.002  # it was moving when the controller died
+    assert moving > 0.002  # it was away from zero when the controller died
     settle = moving / can_config.gateway_ramp_mps + 3.0  # the ramp, then the table settles
     after = values[times > settle]
     assert after.size > 100 and np.abs(after).max() < 0.5e-3
