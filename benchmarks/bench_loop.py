@@ -231,6 +231,24 @@ def cyclictest_path() -> str | None:
     return path
 
 
+def histogram_overflows(stdout: str) -> list[int]:
+    """Per-thread counts of the ``# Histogram Overflows:`` line of cyclictest's output."""
+    match = re.search(r"# Histogram Overflows:((?: *\d+)+)", stdout)
+    return [int(v) for v in match.group(1).split()] if match else [0] * 64
+
+
+def histogram_arrays(thread: dict, overflows: int) -> tuple[np.ndarray, np.ndarray]:
+    """(latency [us], count) of one thread of cyclictest's JSON histogram; the
+    ``overflows`` beyond its range are counted at the thread's maximum (a lower bound)."""
+    hist = thread["histogram"]
+    lat = np.array([int(k) for k in hist], dtype=np.float64)
+    counts = np.array([hist[k] for k in hist], dtype=np.int64)
+    if overflows:
+        lat = np.append(lat, float(thread["max"]))
+        counts = np.append(counts, overflows)
+    return lat, counts
+
+
 def start_cyclictest(binary: str, interval_us: int, priority: int, duration_s: int,
                      workdir: Path, cpu: int | None = None, tag: str = "") -> tuple:
     """Start one cyclictest run: one FIFO thread, mlockall, histogram in JSON.
@@ -265,14 +283,8 @@ def finish_cyclictest(handle: tuple, cancel: bool = False) -> dict | None:
     if proc.returncode != 0 or not out.is_file():
         raise RuntimeError(f"cyclictest failed ({proc.returncode}): {stderr.strip()}")
     thread = json.loads(out.read_text())["thread"]["0"]
-    hist = thread["histogram"]
-    lat = np.array([int(k) for k in hist], dtype=np.float64)
-    counts = np.array([hist[k] for k in hist], dtype=np.int64)
-    overflow = re.search(r"# Histogram Overflows: *(\d+)", stdout)
-    overflows = int(overflow.group(1)) if overflow else 0
-    if overflows:  # beyond the histogram: count them at the maximum (a lower bound)
-        lat = np.append(lat, float(thread["max"]))
-        counts = np.append(counts, overflows)
+    overflows = histogram_overflows(stdout)[0]
+    lat, counts = histogram_arrays(thread, overflows)
     result = cyclictest_stats(lat, counts, interval_us)
     result.update(command=" ".join(cmd[:-1]), cycles=int(thread["cycles"]),
                   histogram_overflows=overflows,
@@ -296,13 +308,13 @@ def cyclictest_pair(binary: str, interval_us: int, priority: int, windows: int,
            "-h", str(HIST_MAX_US), f"--json={out}"]
     rows = []
     for _ in range(windows):
-        subprocess.run(cmd, capture_output=True, text=True, timeout=window_s + 60, check=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=window_s + 60,
+                              check=True)
         threads = json.loads(out.read_text())["thread"]
+        overflows = histogram_overflows(proc.stdout)
         row = {}
         for index, cpu in enumerate(cpus):
-            hist = threads[str(index)]["histogram"]
-            lat = np.array([int(k) for k in hist], dtype=np.float64)
-            counts = np.array([hist[k] for k in hist], dtype=np.int64)
+            lat, counts = histogram_arrays(threads[str(index)], overflows[index])
             stats = cyclictest_stats(lat, counts, interval_us)["per_deadline"]
             row[f"cpu{cpu}"] = {"p99_us": stats["p99_us"], "miss_rate": stats["miss_rate"]}
         rows.append(row)

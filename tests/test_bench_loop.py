@@ -38,6 +38,16 @@ def test_cyclictest_stats_per_deadline_miss_rate():
     assert stats["per_deadline"]["miss_rate"] == pytest.approx(4 / 102)
 
 
+def test_histogram_arrays_count_overflows_at_the_maximum():
+    stdout = "# Histogram\n000001 000010\n# Histogram Overflows: 00003 00000\n"
+    assert bench_loop.histogram_overflows(stdout) == [3, 0]
+    thread = {"histogram": {"1": 10, "7": 2}, "max": 250000}
+    lat, counts = bench_loop.histogram_arrays(thread, 3)
+    assert lat.tolist() == [1.0, 7.0, 250000.0] and counts.tolist() == [10, 2, 3]
+    lat, counts = bench_loop.histogram_arrays(thread, 0)
+    assert lat.tolist() == [1.0, 7.0] and counts.tolist() == [10, 2]
+
+
 def test_loop_stats_tells_late_wakeups_from_long_cycles():
     period = 1000.0
     latency = np.array([5.0, 800.0, 300.0, 5.0, 5.0, 700.0, 5.0])

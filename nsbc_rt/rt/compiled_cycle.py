@@ -59,16 +59,17 @@ _EINTR = 4
 #: pacer array (int64): the :class:`~nsbc_rt.rt.loop.Pacer`'s fields
 P_DEADLINE, P_PERIOD, P_SPIN, P_CYCLES, P_MISSED, P_OVERRUNS, P_CONSECUTIVE = range(7)
 PACER_SIZE = 7
-#: integer loop state (int64): reference sample k, reference length, driver sample
-I_K, I_N_REFERENCE, I_DRIVER_SAMPLE = range(3)
-INT_STATE_SIZE = 3
+#: integer loop state (int64): reference sample k, reference length, driver sample,
+#: the command sequence number the loop has handled
+I_K, I_N_REFERENCE, I_DRIVER_SAMPLE, I_SEEN_SEQ = range(4)
+INT_STATE_SIZE = 4
 #: float loop state (float64): last reading's counter, last and previous drive [m]
 F_LAST_READING, F_LAST_DRIVE, F_PREV_DRIVE = range(3)
 FLOAT_STATE_SIZE = 3
 #: result array (float64) of a hand-back: latency [ns], start [ns], table accel
-#: [m/s^2], table disp [m], new reading (0/1), drive [m], flags, cycles done
-R_LATENCY, R_START, R_TABLE_ACCEL, R_TABLE_DISP, R_NEW_READING, R_DRIVE, R_FLAGS = range(7)
-RESULT_SIZE = 7
+#: [m/s^2], table disp [m], drive [m], flags
+R_LATENCY, R_START, R_TABLE_ACCEL, R_TABLE_DISP, R_DRIVE, R_FLAGS = range(6)
+RESULT_SIZE = 6
 
 CHUNK_DONE, CHUNK_COMMAND, CHUNK_TAIL = 0, 1, 2
 _RUNNING = 3  # nsbc_rt.service.states.State.RUNNING
@@ -95,7 +96,7 @@ def _sleep_until(timespec: np.ndarray, target_ns: int) -> None:
 
 
 @njit(cache=True, nogil=True)
-def running_chunk(max_cycles, paced, pacer, seen_seq, advance, io_buffer, measurement,
+def running_chunk(max_cycles, paced, pacer, advance, io_buffer, measurement,
                   sos, zi, sections, gains, drive_history, history_pos, out,
                   supervisor_state, limits, reference, int_state, float_state, row,
                   ring_rows, ring_header, words, sample_rate_hz, result, timespec):
@@ -115,8 +116,6 @@ def running_chunk(max_cycles, paced, pacer, seen_seq, advance, io_buffer, measur
         fast as it goes, as they call ``HardLoop.cycle`` directly).
     pacer, int_state, float_state
         The loop's state (layouts ``P_*``, ``I_*``, ``F_*``), updated in place.
-    seen_seq
-        The command sequence number the loop has handled.
     advance, io_buffer, measurement
         The driver's kernel ``advance(io_buffer, sample, drive)``, its buffer
         and its measurement array (``MEAS_*``), which ``advance`` refreshes.
@@ -150,7 +149,7 @@ def running_chunk(max_cycles, paced, pacer, seen_seq, advance, io_buffer, measur
         start = now
         result[R_LATENCY] = latency
         result[R_START] = start
-        if words[C_CMD_SEQ] != seen_seq:
+        if words[C_CMD_SEQ] != int_state[I_SEEN_SEQ]:
             return CHUNK_COMMAND, done
         table_accel = measurement[MEAS_TABLE_ACCEL]
         table_disp = measurement[MEAS_TABLE_DISP]
@@ -164,7 +163,6 @@ def running_chunk(max_cycles, paced, pacer, seen_seq, advance, io_buffer, measur
         if flags != 0 or k + 1 >= int_state[I_N_REFERENCE]:
             result[R_TABLE_ACCEL] = table_accel
             result[R_TABLE_DISP] = table_disp
-            result[R_NEW_READING] = 1.0 if new_reading else 0.0
             result[R_DRIVE] = drive
             result[R_FLAGS] = flags
             return CHUNK_TAIL, done

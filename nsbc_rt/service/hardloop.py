@@ -129,6 +129,7 @@ class HardLoop:
         self.chunk_cycles = max(1, round(0.06 * self.fs))  # back to Python every 60 ms at most
         self._io: CompiledIo | None = None
         self._chunk_call = None
+        self._chunk_args: tuple = ()
         self._pacer_state = np.zeros(cc.PACER_SIZE, dtype=np.int64)
         self._int_state = np.zeros(cc.INT_STATE_SIZE, dtype=np.int64)
         self._float_state = np.zeros(cc.FLOAT_STATE_SIZE)
@@ -153,12 +154,7 @@ class HardLoop:
                             0, 0.0, 0.0, 0.0, 0, 0, 0, 0)
         io = self.driver.compiled_io() if self.compiled and first_model is not None else None
         if io is not None:  # compile (or load) the compiled cycle for this driver; runs nothing
-            cc.running_chunk(0, False, np.zeros_like(self._pacer_state), 0, io.advance,
-                             io.buffer, io.measurement, *arrays, np.zeros((3, 1)),
-                             np.zeros_like(self._int_state), np.zeros_like(self._float_state),
-                             np.zeros_like(self.row), np.zeros((2, self.row.shape[0])),
-                             np.zeros_like(self._ring_header), np.zeros_like(self._words),
-                             self.fs, np.zeros_like(self._chunk_result), self._timespec)
+            cc.running_chunk(0, False, *self._chunk_arguments(io, arrays, np.zeros((3, 1))))
         self.supervisor.check(0.0, 0.0, 0.0, 0.0, 0.0, True, 0)
         self.supervisor.reset()
         self.ramp.start(0.0, 0.0)
@@ -243,7 +239,10 @@ class HardLoop:
             self.driver.mark_run_start()  # this cycle's reading is the run's sample 0
             self._io = (self.driver.compiled_io()
                         if self.compiled and not self.hardware_paced else None)
-            self._chunk_call = self._bind_chunk() if self._io is not None else None
+            if self._io is not None:
+                self._chunk_args = self._chunk_arguments(self._io, self._step_arrays,
+                                                         self.reference)
+                self._chunk_call = self._bind_chunk()
             self.emit("run_start", sample_rate_hz=self.fs, samples_planned=self.n_reference,
                       **self.run_info)
             self._set_state(target)
@@ -378,12 +377,34 @@ class HardLoop:
                             pacer.overruns, pacer.missed, self.k)
         self.row[_COMPUTE] = (time.monotonic_ns() - start_ns) * 1e-3
 
+    def _python_cycle(self, paced: bool, close: bool = True) -> None:
+        """One sample through the Python cycle: pre-warm, wait, :meth:`cycle`, close.
+
+        Real-time as :meth:`cycle` is.  Unpaced (a hardware-paced driver, or
+        tests) there is no pre-warm and no wait; ``close=False`` also leaves
+        the pacer alone (tests that keep no time).
+        """
+        if paced and self.prewarm_ns:
+            self.pacer.sleep_before(self.prewarm_ns)
+            self.prewarm()
+        latency = self.pacer.wait() if paced else 0
+        self.cycle(latency, time.monotonic_ns())
+        if close:
+            self._close_cycle()
+
     def _close_cycle(self) -> None:
         """Advance the pacer; record the longest run of overruns.  Real-time."""
         if self.pacer.finish_cycle() and self.pacer.consecutive_overruns >= 1:
             self.control.words[cb.C_MAX_CONSECUTIVE_OVERRUNS] = max(
                 self.control.words[cb.C_MAX_CONSECUTIVE_OVERRUNS],
                 self.pacer.consecutive_overruns)
+
+    def _chunk_arguments(self, io: CompiledIo, step_arrays: tuple, reference) -> tuple:
+        """:func:`~nsbc_rt.rt.compiled_cycle.running_chunk`'s arguments after
+        ``max_cycles, paced``: the same objects for a whole run.  Not per sample."""
+        return (self._pacer_state, io.advance, io.buffer, io.measurement, *step_arrays,
+                reference, self._int_state, self._float_state, self.row, self._ring_rows,
+                self._ring_header, self._words, self.fs, self._chunk_result, self._timespec)
 
     def _bind_chunk(self):
         """The compiled chunk for this run's argument types, resolved once.
@@ -397,12 +418,8 @@ class HardLoop:
         """
         from numba import typeof
 
-        io = self._io
-        args = (0, True, self._pacer_state, self.seen_seq, io.advance, io.buffer,
-                io.measurement, *self._step_arrays, self.reference, self._int_state,
-                self._float_state, self.row, self._ring_rows, self._ring_header, self._words,
-                self.fs, self._chunk_result, self._timespec)
-        overload = cc.running_chunk.overloads.get(tuple(typeof(a) for a in args))
+        types = tuple(typeof(a) for a in (0, True, *self._chunk_args))
+        overload = cc.running_chunk.overloads.get(types)
         return cc.running_chunk if overload is None else overload.entry_point
 
     def run_compiled_chunk(self, paced: bool = True) -> None:
@@ -421,13 +438,7 @@ class HardLoop:
         io = self._io
         budget = min(self.chunk_cycles, io.budget(), self.n_reference - self.k)
         if budget <= 0:  # the driver needs its Python side for this sample
-            if paced and self.prewarm_ns:
-                self.pacer.sleep_before(self.prewarm_ns)
-                self.prewarm()
-            latency = self.pacer.wait() if paced else 0
-            self.cycle(latency, time.monotonic_ns())
-            if paced:
-                self._close_cycle()
+            self._python_cycle(paced, close=paced)
             return
         pacer, ps = self.pacer, self._pacer_state
         ps[cc.P_DEADLINE] = pacer.deadline_ns
@@ -441,14 +452,11 @@ class HardLoop:
         ints[cc.I_K] = self.k
         ints[cc.I_N_REFERENCE] = self.n_reference
         ints[cc.I_DRIVER_SAMPLE] = io.sample()
+        ints[cc.I_SEEN_SEQ] = self.seen_seq
         floats[cc.F_LAST_READING] = self.last_reading
         floats[cc.F_LAST_DRIVE] = self.last_drive
         floats[cc.F_PREV_DRIVE] = self.prev_drive
-        code, done = self._chunk_call(budget, paced, ps, self.seen_seq, io.advance, io.buffer,
-                                      io.measurement, *self._step_arrays, self.reference,
-                                      ints, floats, self.row, self._ring_rows,
-                                      self._ring_header, self._words, self.fs,
-                                      self._chunk_result, self._timespec)
+        code, done = self._chunk_call(budget, paced, *self._chunk_args)
         pacer.deadline_ns = int(ps[cc.P_DEADLINE])
         pacer.cycles = int(ps[cc.P_CYCLES])
         pacer.missed = int(ps[cc.P_MISSED])
@@ -478,7 +486,6 @@ class HardLoop:
         paced = not self.driver.hardware_paced
         self.pacer.start()
         deadline = None if stop_after is None else time.monotonic() + stop_after
-        prewarm = self.prewarm_ns if paced else 0
         while True:
             if self.sigterm:  # SIGTERM (main): ramp down if running, then leave
                 self.sigterm = False
@@ -488,12 +495,7 @@ class HardLoop:
             if self._io is not None and self.state == State.RUNNING and paced:
                 self.run_compiled_chunk()
             else:
-                if prewarm:
-                    self.pacer.sleep_before(prewarm)
-                    self.prewarm()
-                latency = self.pacer.wait() if paced else 0
-                self.cycle(latency, time.monotonic_ns())
-                self._close_cycle()
+                self._python_cycle(paced)
             if self.shutdown and self.state not in (State.RUNNING, State.RAMP_DOWN):
                 return
             if deadline is not None and time.monotonic() > deadline:
