@@ -3,7 +3,7 @@
 All in one run, one after the other:
 
 1. **Codec cost per sample**: cantools ``decode`` of the two sensor frames plus
-   ``encode`` of the drive frame, against the packers :mod:`drivers.can.protocol`
+   ``encode`` of the drive frame, against the packers :mod:`nsbc_rt.drivers.can.protocol`
    precomputes from the same DBC (what the driver uses).
 2. **One-way bus latency**: a sender process sends an 8-byte frame every 1 ms with
    its ``CLOCK_MONOTONIC`` send time in the data; this process receives it and
@@ -41,8 +41,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from drivers.can.protocol import DEFAULT_DBC, load_protocol  # noqa: E402
-from drivers.canbus.wire import frame_bits  # noqa: E402
+from nsbc_rt.drivers.can.protocol import DEFAULT_DBC, load_protocol  # noqa: E402
+from nsbc_rt.drivers.canbus.wire import frame_bits  # noqa: E402
 
 
 def percentiles(values_us: np.ndarray) -> dict:
@@ -110,7 +110,7 @@ def one_way(bus_rx: can.BusABC, n: int, start_sender) -> dict:
 
 
 def start_broker(channel: str, bitrate: int, priority: int) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "drivers.canbus.broker", "--channel",
+    proc = subprocess.Popen([sys.executable, "-m", "nsbc_rt.drivers.canbus.broker", "--channel",
                              channel, "--bitrate", str(bitrate), "--priority", str(priority)],
                             stdout=subprocess.PIPE, text=True, cwd=REPO)
     assert "listening" in proc.stdout.readline()

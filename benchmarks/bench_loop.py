@@ -80,7 +80,7 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "paper-sim.toml"
 KOBE = "kobe1995_jma_ns.AT2"
 HIST_MAX_US = 200_000  #: cyclictest histogram range [us]; longer wake-ups count as overflows
-RUNNING, RAMP_DOWN = 3, 4  # nsbc_rt.service.states.State codes
+RUNNING, RAMP_DOWN = 3, 4  # nsbc_rt.rt.states.State codes
 
 
 # --------------------------------------------------------------------------- machine state
@@ -483,8 +483,8 @@ def run_loop(config_path: Path, record, scale: float, duration_s: float,
     called once the run has ended; what that returns is stored under
     ``"alongside"`` (the ``concurrent`` mode's cyclictest on the other CPU).
     """
+    from nsbc_rt.rt import control_block as cb
     from nsbc_rt.rt.ring import FIELD_INDEX
-    from nsbc_rt.service import control as cb
     from nsbc_rt.service.daemon import Daemon
 
     daemon = Daemon(config_path)
@@ -605,15 +605,15 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
     kernel paced like the loop (what any per-sample call costs here after a
     sleep).  Not real-time itself; a diagnostic.
     """
-    from nsbc_rt.config import load_config
+    from nsbc_rt.config import RealtimeConfig, load_config
     from nsbc_rt.control.design import design_from_config
     from nsbc_rt.records.prepare import prepare_reference
+    from nsbc_rt.rt import control_block as cb
     from nsbc_rt.rt.controller import pack_design
-    from nsbc_rt.rt.loop import Pacer, RtSettings, apply_rt_hygiene, release_rt_hygiene
+    from nsbc_rt.rt.loop import Pacer, apply_rt_hygiene, release_rt_hygiene
     from nsbc_rt.rt.ring import DEFAULT_DIR, EventRing, SampleRing
-    from nsbc_rt.service import control as cb
+    from nsbc_rt.rt.states import Command, State
     from nsbc_rt.service.hardloop import HardLoop, open_configured_driver
-    from nsbc_rt.service.states import Command, State
 
     config = load_config(config_path)
     tag = f"nsbc-bench-{os.getpid()}-cycle"
@@ -640,7 +640,7 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
             for mode, priority in (("hot", 80), ("paced", 80), ("paced_prewarm", 80),
                                    ("busy_wait", 0), ("paced_floor", 80)):
                 loop._apply(Command.START, State.RUNNING, "")
-                settings = RtSettings(sched_fifo_priority=priority)
+                settings = RealtimeConfig(sched_fifo_priority=priority)
                 apply_rt_hygiene(settings)
                 pacer = Pacer(period, config.realtime.spin_ns)
                 times = np.empty(samples)

@@ -252,7 +252,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
 
 def cmd_canbus(args: argparse.Namespace) -> int:
     """The cross-process CAN bus broker."""
-    from drivers.canbus.broker import run_broker
+    from nsbc_rt.drivers.canbus.broker import run_broker
 
     return run_broker(args.channel, args.bitrate, args.quiet, args.priority)
 
@@ -400,7 +400,7 @@ def build_parser() -> argparse.ArgumentParser:
     dmn.add_argument("--config", default=DEFAULT_CONFIG, help="TOML config file")
     dmn.set_defaults(func=cmd_daemon)
 
-    from drivers.canbus.broker import add_arguments as canbus_arguments
+    from nsbc_rt.drivers.canbus.broker import add_arguments as canbus_arguments
     from nsbc_rt.service.plant_node import add_arguments as plant_arguments
 
     plant = sub.add_parser("plant", help="the simulated table as a CAN node (HIL)",

@@ -263,7 +263,7 @@ def plot_log(run: dict, out_dir: str | Path) -> list[Path]:
     from types import SimpleNamespace
 
     from nsbc_rt.metrics import fourier_similarity, time_similarity
-    from nsbc_rt.service.states import State
+    from nsbc_rt.rt.states import State
 
     running = run["state"] == State.RUNNING
     fs = float(run["sample_rate_hz"])

@@ -11,9 +11,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from drivers.base import MEAS_TABLE_ACCEL, open_driver
 from nsbc_rt.config import Config
 from nsbc_rt.control.design import ControllerDesign, design_from_config
+from nsbc_rt.hardware.driver import MEAS_TABLE_ACCEL
+from nsbc_rt.hardware.registry import open_driver
 from nsbc_rt.metrics import fourier_similarity, time_similarity
 from nsbc_rt.records.prepare import PreparedReference
 from nsbc_rt.rt.controller import OUT_SIZE, OUTPUT_NAMES, NsbcController
@@ -119,8 +120,7 @@ def closed_loop(design: ControllerDesign, reference: PreparedReference, config: 
     outputs = np.zeros((n, OUT_SIZE))
     table_accel = np.zeros(n)
     r_acc, r_vel, r_disp = reference.accel_mps2, reference.vel_mps, reference.disp_m
-    with open_driver(plant_config.backend, system=config.system, plant=plant_config,
-                     sample_rate_hz=config.sample_rate_hz, record_samples=n,
+    with open_driver("sim", config, plant=plant_config, record_samples=n,
                      kernel=kernel) as driver:
         step = controller.step
         out = controller.out

@@ -56,10 +56,10 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
     """
     import json
 
+    from nsbc_rt.rt import control_block as cb
     from nsbc_rt.rt.ring import SAMPLE_FIELDS, EventRing, SampleRing
-    from nsbc_rt.service import control as cb
+    from nsbc_rt.rt.states import Command, State
     from nsbc_rt.service.hardloop import HardLoop, open_configured_driver
-    from nsbc_rt.service.states import Command, State
 
     plan = tmp_path / "plan.npz"
     n_total = write_plan(plan, config, model, scale) + 3000 + samples_before

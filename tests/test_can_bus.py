@@ -9,13 +9,12 @@ from pathlib import Path
 
 import can
 import pytest
-
-from drivers.canbus.wire import frame_bits
+from nsbc_rt.drivers.canbus.wire import frame_bits
 
 
 def start_broker(path: Path, bitrate: int = 0) -> subprocess.Popen:
     """A broker process on ``path``; returns once it listens."""
-    proc = subprocess.Popen([sys.executable, "-m", "drivers.canbus.broker", "--channel",
+    proc = subprocess.Popen([sys.executable, "-m", "nsbc_rt.drivers.canbus.broker", "--channel",
                              str(path), "--bitrate", str(bitrate)], stdout=subprocess.PIPE,
                             text=True)
     line = proc.stdout.readline()
@@ -46,7 +45,7 @@ def bus(path: Path, **kwargs) -> can.BusABC:
 
 
 def test_the_interface_is_registered_with_python_can():
-    assert can.interfaces.BACKENDS["nsbc_ipc"] == ("drivers.canbus.bus", "IpcBus")
+    assert can.interfaces.BACKENDS["nsbc_ipc"] == ("nsbc_rt.drivers.canbus.bus", "IpcBus")
 
 
 def test_frames_go_to_every_other_node_in_order(broker):
@@ -90,7 +89,7 @@ def test_a_missing_broker_is_one_clear_error(tmp_path):
 
 
 def test_a_second_broker_on_the_same_channel_is_refused(broker):
-    result = subprocess.run([sys.executable, "-m", "drivers.canbus.broker", "--channel",
+    result = subprocess.run([sys.executable, "-m", "nsbc_rt.drivers.canbus.broker", "--channel",
                              str(broker)], capture_output=True, text=True, timeout=30)
     assert result.returncode == 2 and "already listens" in result.stderr
 

@@ -9,8 +9,18 @@ import can
 import cantools
 import numpy as np
 import pytest
+from nsbc_rt.drivers.can.protocol import (
+    DEFAULT_DBC,
+    EXPECTED,
+    ProtocolError,
+    crc8_sae_j1850,
+    frame_table,
+    load_protocol,
+)
 
-from drivers.base import (
+from nsbc_rt.config.driver import CanConfig
+from nsbc_rt.errors import DriverError
+from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
     MEAS_STATUS,
     MEAS_TABLE_ACCEL,
@@ -21,16 +31,6 @@ from drivers.base import (
     STATUS_STROKE_LIMIT,
     open_driver,
 )
-from drivers.can.protocol import (
-    DEFAULT_DBC,
-    EXPECTED,
-    ProtocolError,
-    crc8_sae_j1850,
-    frame_table,
-    load_protocol,
-)
-from nsbc_rt.config.driver import CanConfig
-from nsbc_rt.errors import DriverError
 
 DB = cantools.database.load_file(str(DEFAULT_DBC))
 _channels = itertools.count()

@@ -11,14 +11,14 @@ import can
 import cantools
 import pytest
 from helpers import cli
+from nsbc_rt.drivers.can.gateway import Gateway, GatewayFaults
+from nsbc_rt.drivers.can.protocol import DEFAULT_DBC, crc8_sae_j1850, load_protocol
+from nsbc_rt.drivers.sim.plant import Plant
 
-from drivers.base import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
-from drivers.can.gateway import Gateway, GatewayFaults
-from drivers.can.protocol import DEFAULT_DBC, crc8_sae_j1850, load_protocol
-from drivers.sim.plant import Plant
 from nsbc_rt.config import load_config
 from nsbc_rt.config.driver import CanConfig
 from nsbc_rt.errors import ConfigError
+from nsbc_rt.hardware.driver import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
 
 REPO = Path(__file__).resolve().parents[1]
 DB = cantools.database.load_file(str(DEFAULT_DBC))

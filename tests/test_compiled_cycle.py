@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import run_hard_loop
+from nsbc_rt.drivers.sim.layout import NOISE_ROWS
 
-from drivers.base import open_driver
-from drivers.sim.layout import NOISE_ROWS
 from nsbc_rt.config import FaultInjection, load_config
+from nsbc_rt.hardware.registry import open_driver
 from nsbc_rt.rt import compiled_cycle as cc
 from nsbc_rt.rt import cycle
 
@@ -83,31 +83,28 @@ def test_a_command_mid_run_is_handled_by_the_next_cycle(tmp_path):
 
 def test_sim_driver_offers_compiled_io_only_when_write_is_the_kernel():
     config = load_config(PAPER_CONFIG)
-    kwargs = {"system": config.system, "sample_rate_hz": config.sample_rate_hz}
-    with open_driver("sim", plant=config.plant, **kwargs) as driver:
+    with open_driver("sim", config) as driver:
         io = driver.compiled_io()
         assert io is not None and io.measurement is driver.read()
         assert io.sample() == 0 and 0 < io.budget()
     faulty = dataclasses.replace(config.plant, faults=FaultInjection(nan_at_s=1.0))
-    with open_driver("sim", plant=faulty, **kwargs) as driver:
+    with open_driver("sim", config, plant=faulty) as driver:
         assert driver.compiled_io() is None
-    with open_driver("sim", plant=config.plant, record_samples=10, **kwargs) as driver:
+    with open_driver("sim", config, kernel="python") as driver:
         assert driver.compiled_io() is None
 
 
 def test_compiled_advance_equals_write(tmp_path):
     """The kernel plus commit does what ``write`` does, across a noise refill."""
     config = load_config(PAPER_CONFIG)
-    kwargs = {"system": config.system, "plant": config.plant,
-              "sample_rate_hz": config.sample_rate_hz}
-    with open_driver("sim", **kwargs) as plain, open_driver("sim", **kwargs) as fast:
+    with open_driver("sim", config) as plain, open_driver("sim", config) as fast:
         io = fast.compiled_io()
         n = io.budget()
         drives = 0.01 * np.sin(2 * np.pi * 1.5 * np.arange(n) / config.sample_rate_hz)
         for k, drive in enumerate(drives):
             np.testing.assert_array_equal(plain.read(), fast.read())
             plain.write(float(drive))
-            io.advance(io.buffer, io.sample() + k, float(drive))
+            io.advance(io.buffer, io.record, io.sample() + k, float(drive))
         io.commit(n, float(drives[-1]))
         np.testing.assert_array_equal(plain.read(), fast.read())
         assert fast.plant.sample_index == plain.plant.sample_index
@@ -116,7 +113,7 @@ def test_compiled_advance_equals_write(tmp_path):
         assert io.budget() == NOISE_ROWS
         for k in range(3):
             plain.write(0.002 * k)
-            io.advance(io.buffer, io.sample() + k, 0.002 * k)
+            io.advance(io.buffer, io.record, io.sample() + k, 0.002 * k)
         io.commit(3, 0.004)
         np.testing.assert_array_equal(plain.read(), fast.read())
         plain.write(0.0)  # and write goes on from there without refilling twice

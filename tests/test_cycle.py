@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 from helpers import run_hard_loop
 
-from drivers.base import open_driver
 from nsbc_rt.config import load_config
 from nsbc_rt.control.design import design_from_config
+from nsbc_rt.hardware.registry import open_driver
+from nsbc_rt.rt import control_block as cb
 from nsbc_rt.rt import cycle
 from nsbc_rt.rt.controller import NsbcController
 from nsbc_rt.rt.ring import H_WRITE_COUNT, N_FIELDS
 from nsbc_rt.rt.supervisor import Supervisor
-from nsbc_rt.service import control as cb
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_CONFIG = REPO / "configs" / "paper-sim.toml"
@@ -119,9 +119,7 @@ def test_prewarm_changes_nothing(tmp_path):
 
 def test_sim_driver_prewarm_leaves_the_plant_untouched():
     config = load_config(PAPER_CONFIG)
-    kwargs = {"system": config.system, "plant": config.plant,
-              "sample_rate_hz": config.sample_rate_hz}
-    with open_driver("sim", **kwargs) as plain, open_driver("sim", **kwargs) as warm:
+    with open_driver("sim", config) as plain, open_driver("sim", config) as warm:
         for k in range(300):
             drive = 0.01 * np.sin(2 * np.pi * 2.0 * k / config.sample_rate_hz)
             warm.prewarm()

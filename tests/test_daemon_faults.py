@@ -32,8 +32,8 @@ import pytest
 from helpers import cli, free_port
 
 from nsbc_rt.config import Config, load_config
+from nsbc_rt.rt.states import State
 from nsbc_rt.service.mcap_read import read_run
-from nsbc_rt.service.states import State
 
 pytestmark = pytest.mark.slow
 
@@ -387,7 +387,7 @@ def _wait_for(predicate, timeout_s: float, what: str):
 
 
 def test_killing_logger_and_telemetry_mid_run_leaves_the_loop_alone(tmp_path):
-    from nsbc_rt.service import control as cb
+    from nsbc_rt.rt import control_block as cb
 
     with running_daemon(tmp_path) as daemon:
         code, undisturbed = daemon.run("--scale", "1.0")
@@ -467,7 +467,7 @@ def test_killing_logger_and_telemetry_mid_run_leaves_the_loop_alone(tmp_path):
 @pytest.mark.slow
 def test_sigterm_mid_run_ramps_down_flushes_the_log_and_exits_cleanly(tmp_path):
     """``systemctl stop`` during a run: the table comes home, the log is complete."""
-    from nsbc_rt.service import control as cb
+    from nsbc_rt.rt import control_block as cb
 
     with running_daemon(tmp_path) as daemon:
         control = cb.ControlBlock(next(tmp_path.glob("nsbc-*-control")))  # read-only use

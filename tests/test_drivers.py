@@ -10,9 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from nsbc_rt.drivers.sim.backend import SimPlantDriver
 
 from drivers import base
-from drivers.base import (
+from nsbc_rt.config import FrictionConfig, PlantConfig, Storey, StoreySpring, SystemParams
+from nsbc_rt.errors import DriverError
+from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
     MEAS_STATUS,
     MEAS_TABLE_ACCEL,
@@ -24,9 +27,6 @@ from drivers.base import (
     open_driver,
     register_backend,
 )
-from drivers.sim.backend import SimPlantDriver
-from nsbc_rt.config import FrictionConfig, PlantConfig, Storey, StoreySpring, SystemParams
-from nsbc_rt.errors import DriverError
 
 PAPER = SystemParams(
     table_mass_kg=315.0, table_damping_Ns_per_m=4780.0, table_stiffness_N_per_m=71060.0,
@@ -126,8 +126,8 @@ def test_sim_is_found_without_entry_points(no_entry_points, clean_registry):
 
 def test_entry_points_are_listed_and_loaded_lazily(monkeypatch, clean_registry):
     monkeypatch.setattr(metadata, "entry_points", fake_entry_points(
-        ("sim", "drivers.sim.backend:SimPlantDriver"),
-        ("sim2", "drivers.sim.backend:SimPlantDriver"),
+        ("sim", "nsbc_rt.drivers.sim.backend:SimPlantDriver"),
+        ("sim2", "nsbc_rt.drivers.sim.backend:SimPlantDriver"),
         ("broken", "no_such_module_nsbc:Driver"),
     ))
     assert available_backends() == ["broken", "can", "sim", "sim2"]    # nothing imported for this
@@ -141,11 +141,11 @@ def test_entry_points_are_listed_and_loaded_lazily(monkeypatch, clean_registry):
 def test_installed_entry_point_matches_the_builtin():
     # pyproject.toml declares the same target as the builtin fallback map
     text = (REPO / "pyproject.toml").read_text()
-    assert 'sim = "drivers.sim.backend:SimPlantDriver"' in text
-    assert base.BUILTIN_BACKENDS["sim"] == "drivers.sim.backend:SimPlantDriver"
+    assert 'sim = "nsbc_rt.drivers.sim.backend:SimPlantDriver"' in text
+    assert base.BUILTIN_BACKENDS["sim"] == "nsbc_rt.drivers.sim.backend:SimPlantDriver"
     assert "sim" in available_backends()     # whether or not the package is installed
-    assert 'can = "drivers.can.backend:CanDriver"' in text
-    assert base.BUILTIN_BACKENDS["can"] == "drivers.can.backend:CanDriver"
+    assert 'can = "nsbc_rt.drivers.can.backend:CanDriver"' in text
+    assert base.BUILTIN_BACKENDS["can"] == "nsbc_rt.drivers.can.backend:CanDriver"
 
 
 def test_unknown_backend_lists_the_known_ones(no_entry_points, clean_registry):
@@ -158,9 +158,9 @@ def test_register_backend_class_and_string(no_entry_points, clean_registry):
     register_backend("counting", CountingDriver)
     driver = open_driver("counting", sample_rate_hz=500.0)
     assert isinstance(driver, CountingDriver) and driver.sample_rate_hz == 500.0
-    register_backend("sim-alias", "drivers.sim.backend:SimPlantDriver")
+    register_backend("sim-alias", "nsbc_rt.drivers.sim.backend:SimPlantDriver")
     assert isinstance(open_driver("sim-alias", **SIM_KWARGS), SimPlantDriver)
-    register_backend("missing", "drivers.sim.backend:NoSuchClass")
+    register_backend("missing", "nsbc_rt.drivers.sim.backend:NoSuchClass")
     with pytest.raises(DriverError, match="missing") as info:
         open_driver("missing")
     assert isinstance(info.value.__cause__, AttributeError)

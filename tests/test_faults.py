@@ -18,16 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import run_hard_loop
+from nsbc_rt.drivers.sim.backend import SimPlantDriver
+from nsbc_rt.drivers.sim.faults import FaultInjector
 
-from drivers.base import (
-    MEAS_SAMPLE,
-    MEAS_STATUS,
-    MEAS_TABLE_ACCEL,
-    MEAS_TABLE_DISP,
-    Driver,
-)
-from drivers.sim.backend import SimPlantDriver
-from drivers.sim.faults import FaultInjector
 from nsbc_rt.config import (
     FaultInjection,
     PlantConfig,
@@ -37,6 +30,13 @@ from nsbc_rt.config import (
     load_config,
 )
 from nsbc_rt.errors import ConfigError
+from nsbc_rt.hardware.driver import (
+    MEAS_SAMPLE,
+    MEAS_STATUS,
+    MEAS_TABLE_ACCEL,
+    MEAS_TABLE_DISP,
+    Driver,
+)
 from nsbc_rt.rt.supervisor import SupervisorLimits
 
 REPO = Path(__file__).resolve().parents[1]

@@ -8,7 +8,8 @@ import sys
 import textwrap
 import time
 
-from nsbc_rt.rt.loop import Pacer, RtSettings, apply_rt_hygiene
+from nsbc_rt.config import RealtimeConfig
+from nsbc_rt.rt.loop import Pacer, apply_rt_hygiene
 
 PERIOD_NS = 1_000_000
 
@@ -50,8 +51,9 @@ def test_rt_hygiene_applies_or_warns_in_a_child_process():
     """Each switch either takes effect or returns a warning that says so."""
     code = textwrap.dedent("""
         import gc, json, os
-        from nsbc_rt.rt.loop import RtSettings, apply_rt_hygiene, release_rt_hygiene
-        settings = RtSettings(sched_fifo_priority=10, lock_memory=True, cpu=0)
+        from nsbc_rt.config import RealtimeConfig
+        from nsbc_rt.rt.loop import apply_rt_hygiene, release_rt_hygiene
+        settings = RealtimeConfig(sched_fifo_priority=10, lock_memory=True, cpu=0)
         warnings = apply_rt_hygiene(settings)
         state = dict(warnings=warnings, fifo=os.sched_getscheduler(0) == os.SCHED_FIFO,
                      affinity=sorted(os.sched_getaffinity(0)), gc=gc.isenabled())
@@ -70,5 +72,5 @@ def test_rt_hygiene_applies_or_warns_in_a_child_process():
 
 
 def test_switches_off_change_nothing():
-    assert apply_rt_hygiene(RtSettings(sched_fifo_priority=0, lock_memory=False, cpu=None,
+    assert apply_rt_hygiene(RealtimeConfig(sched_fifo_priority=0, lock_memory=False, cpu=None,
                                        timer_slack_ns=0, freeze_gc=False)) == []

@@ -29,9 +29,9 @@ import pytest
 import zenoh
 
 from nsbc_rt.rt.ring import DEFAULT_DIR, FIELD_INDEX, N_FIELDS, EventRing, SampleRing
+from nsbc_rt.rt.states import State
 from nsbc_rt.service import monitor as mon
 from nsbc_rt.service import zenoh_config as zc
-from nsbc_rt.service.states import State
 
 _F = FIELD_INDEX
 FS = 1000.0

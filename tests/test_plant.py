@@ -7,11 +7,11 @@ import math
 
 import numpy as np
 import pytest
+from nsbc_rt.drivers.sim import plant as plant_module
+from nsbc_rt.drivers.sim.backend import SimPlantDriver
+from nsbc_rt.drivers.sim.plant import Plant, split_delay
 from scipy import signal
 
-from drivers.sim import plant as plant_module
-from drivers.sim.backend import SimPlantDriver
-from drivers.sim.plant import Plant, split_delay
 from nsbc_rt.config import FrictionConfig, PlantConfig, Storey, StoreySpring, SystemParams
 from nsbc_rt.errors import ConfigError
 

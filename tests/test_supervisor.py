@@ -12,11 +12,12 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from drivers.base import MEAS_SAMPLE, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, open_driver
 from nsbc_rt.config import load_config, parse_config
 from nsbc_rt.control.design import design_from_config
 from nsbc_rt.control.stability import analyse
 from nsbc_rt.errors import ConfigError
+from nsbc_rt.hardware.driver import MEAS_SAMPLE, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
+from nsbc_rt.hardware.registry import open_driver
 from nsbc_rt.records import read_record
 from nsbc_rt.records.prepare import prepare_reference
 from nsbc_rt.rt.controller import OUT_SIGMA, NsbcController
@@ -568,8 +569,7 @@ def _supervised_run(config, reference, model: str, limits: SupervisorLimits,
     r_acc, r_vel, r_disp = reference.accel_mps2, reference.vel_mps, reference.disp_m
     drives = np.zeros(n)
     trip, last, previous, last_reading = None, 0.0, 0.0, -1.0
-    with open_driver("sim", system=config.system, plant=config.plant, sample_rate_hz=fs,
-                     record_samples=n) as driver:
+    with open_driver("sim", config, record_samples=n) as driver:
         for k in range(n):
             measurement = driver.read()
             accel, disp = measurement[MEAS_TABLE_ACCEL], measurement[MEAS_TABLE_DISP]

@@ -11,8 +11,8 @@ import pytest
 from helpers import cli, paper_daemon
 
 from nsbc_rt.config import load_config
+from nsbc_rt.rt.states import State
 from nsbc_rt.service.mcap_read import read_run
-from nsbc_rt.service.states import State
 from nsbc_rt.sysid.identify import IdentifyOptions, make_excitation
 
 REPO = Path(__file__).resolve().parents[1]

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from nsbc_rt.drivers.sim.backend import SimPlantDriver
+from nsbc_rt.drivers.sim.layout import P_N_STATE, pack_params
 
-from drivers.sim.backend import SimPlantDriver
-from drivers.sim.layout import P_N_STATE, pack_params
 from nsbc_rt.config import (
     FrictionConfig,
     PlantConfig,

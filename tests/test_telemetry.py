@@ -29,10 +29,10 @@ import zenoh
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.metrics import fourier_similarity, time_similarity
 from nsbc_rt.rt.ring import DEFAULT_DIR, FIELD_INDEX, N_FIELDS, SAMPLE_FIELDS, EventRing, SampleRing
+from nsbc_rt.rt.states import State
 from nsbc_rt.service import telemetry as tm
 from nsbc_rt.service import telemetry_codec as tc
 from nsbc_rt.service import zenoh_config as zc
-from nsbc_rt.service.states import State
 
 REPO = Path(__file__).resolve().parents[1]
 _F = FIELD_INDEX

@@ -7,7 +7,7 @@ Cycle, for sample k (hardware paced: the gateway's sensor frames set the pace)::
 
 The driver only speaks python-can (``can.Bus(**[driver.can])``): it does not know
 whether the bus is SocketCAN, PCAN, Kvaser, ``virtual`` or the cross-process
-``nsbc_ipc`` bus.  The frames come from the DBC (:mod:`drivers.can.protocol`).
+``nsbc_ipc`` bus.  The frames come from the DBC (:mod:`nsbc_rt.drivers.can.protocol`).
 
 Checks, each counted (:meth:`CanDriver.statistics`):
 
@@ -37,8 +37,17 @@ from typing import Any
 
 import can as pycan
 import numpy as np
+from nsbc_rt.drivers.can.protocol import (
+    GW_STATUS_STROKE_LIMIT,
+    GW_STATUS_WATCHDOG,
+    NODE_IDLE,
+    NODE_RUNNING,
+    load_protocol,
+)
 
-from drivers.base import (
+from nsbc_rt.config.driver import CanConfig
+from nsbc_rt.errors import DriverError
+from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
     MEAS_STATUS,
     MEAS_TABLE_ACCEL,
@@ -50,15 +59,6 @@ from drivers.base import (
     STATUS_STROKE_LIMIT,
     Driver,
 )
-from drivers.can.protocol import (
-    GW_STATUS_STROKE_LIMIT,
-    GW_STATUS_WATCHDOG,
-    NODE_IDLE,
-    NODE_RUNNING,
-    load_protocol,
-)
-from nsbc_rt.config.driver import CanConfig
-from nsbc_rt.errors import DriverError
 
 #: counters of :meth:`CanDriver.statistics`, in the order of the counter array
 COUNTERS = ("frames", "samples", "bridged", "no_reading", "missing", "crc_errors",
@@ -110,7 +110,7 @@ class CanDriver(Driver):
     Raises
     ------
     DriverError
-        If the bus cannot be opened; :class:`~drivers.can.protocol.ProtocolError`
+        If the bus cannot be opened; :class:`~nsbc_rt.drivers.can.protocol.ProtocolError`
         if the DBC does not match.
     """
 
@@ -425,6 +425,12 @@ class CanDriver(Driver):
         index = np.arange(first, self._n_round_trip) % size
         return self._round_trip[index] * 1e-3
 
-    def _close(self) -> None:
+    @classmethod
+    def from_config(cls, config: Any, **overrides: Any) -> CanDriver:
+        """The CAN backend of a loaded config (``[driver.can]``, ``[loop]``)."""
+        can = config.driver.can if config.driver is not None else None
+        return cls(sample_rate_hz=config.sample_rate_hz, can=can, **overrides)
+
+    def _on_close(self) -> None:
         if self._own_bus:
             self.bus.shutdown()

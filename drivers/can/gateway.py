@@ -36,9 +36,7 @@ from typing import Any
 
 import can as pycan
 import numpy as np
-
-from drivers.base import MEAS_STATUS, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, STATUS_STROKE_LIMIT
-from drivers.can.protocol import (
+from nsbc_rt.drivers.can.protocol import (
     FAULT_WATCHDOG,
     GW_STATUS_DRIVE_LATE,
     GW_STATUS_STROKE_LIMIT,
@@ -46,8 +44,15 @@ from drivers.can.protocol import (
     NODE_WATCHDOG,
     Protocol,
 )
+
 from nsbc_rt.config.driver import CanConfig
 from nsbc_rt.errors import ConfigError
+from nsbc_rt.hardware.driver import (
+    MEAS_STATUS,
+    MEAS_TABLE_ACCEL,
+    MEAS_TABLE_DISP,
+    STATUS_STROKE_LIMIT,
+)
 
 #: counters of :meth:`Gateway.statistics`
 GATEWAY_COUNTERS = ("ticks", "drive_frames", "drive_late", "stale_drives", "crc_errors",
@@ -120,7 +125,7 @@ class GatewayFaults:
 
 
 class Gateway:
-    """The gateway around a :class:`drivers.sim.plant.Plant` on a python-can bus.
+    """The gateway around a :class:`nsbc_rt.drivers.sim.plant.Plant` on a python-can bus.
 
     Parameters
     ----------

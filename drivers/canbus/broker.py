@@ -1,13 +1,13 @@
 """The cross-process CAN bus: a broker on a Unix domain stream socket.
 
-Every node (a :class:`drivers.canbus.bus.IpcBus`) connects to the broker's socket.
+Every node (a :class:`nsbc_rt.drivers.canbus.bus.IpcBus`) connects to the broker's socket.
 The broker gives the nodes CAN semantics:
 
 - every frame a node sends is delivered to every *other* node (and to the sender
   too if it asked for its own messages), all nodes see the frames in the same order;
 - each delivered frame carries the time it ended on the bus (``time.time()``);
 - with a ``bitrate`` the bus is paced: a frame occupies the wire for its worst-case
-  stuffed length (:func:`drivers.canbus.wire.frame_bits`) at that bit rate, and when
+  stuffed length (:func:`nsbc_rt.drivers.canbus.wire.frame_bits`) at that bit rate, and when
   several nodes have frames pending the lowest identifier wins arbitration (each
   node's own frames stay in FIFO order, as in one transmit queue);
 - a node that does not read fast enough has its frames queued (up to
@@ -17,7 +17,7 @@ The broker gives the nodes CAN semantics:
   milliseconds of traffic, and this VM stalls processes for longer.)
 
 Run it as ``nsbc-rt canbus --channel PATH [--bitrate 1000000]`` or
-``python -m drivers.canbus.broker``.  Not real-time: one process, one thread; the
+``python -m nsbc_rt.drivers.canbus.broker``.  Not real-time: one process, one thread; the
 only sleeps are the selector timeouts and spins of at most :data:`SPIN_NS`.
 """
 
@@ -35,7 +35,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from drivers.canbus.wire import (
+from nsbc_rt.drivers.canbus.wire import (
     FLAG_EXTENDED,
     HEADER,
     HELLO_ID,
@@ -44,6 +44,7 @@ from drivers.canbus.wire import (
     RECORD_SIZE,
     frame_bits,
 )
+
 from nsbc_rt.errors import NsbcError
 
 #: the last part of a wait for the wire that is spun, not slept [ns]
@@ -348,7 +349,7 @@ def run_broker(channel: str, bitrate: int = 0, quiet: bool = False, priority: in
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m drivers.canbus.broker --channel PATH [--bitrate N]``."""
+    """``python -m nsbc_rt.drivers.canbus.broker --channel PATH [--bitrate N]``."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_arguments(parser)
     args = parser.parse_args(argv)

@@ -5,7 +5,7 @@ user opens it the usual way::
 
     bus = can.Bus(interface="nsbc_ipc", channel="/tmp/nsbc-can0", bitrate=1_000_000)
 
-The channel is the Unix socket path of a running :mod:`drivers.canbus.broker`.
+The channel is the Unix socket path of a running :mod:`nsbc_rt.drivers.canbus.broker`.
 If ``bitrate`` is given and the broker is paced, the two must agree (a node at the
 wrong bit rate cannot join a real bus either).
 """
@@ -16,8 +16,7 @@ import socket
 from typing import Any
 
 import can
-
-from drivers.canbus.wire import (
+from nsbc_rt.drivers.canbus.wire import (
     FLAG_BRS,
     FLAG_ERROR,
     FLAG_ESI,

@@ -9,7 +9,7 @@ The driver is not hardware paced: ``read`` never blocks, the loop sets the pace
 (or runs as fast as it can in an offline simulation).  With ``record_samples``
 > 0 every sample's states go into preallocated arrays (:meth:`recording`).
 
-Sensor faults (``[plant.faults]``, see :mod:`drivers.sim.faults`) act on the
+Sensor faults (``[plant.faults]``, see :mod:`nsbc_rt.drivers.sim.faults`) act on the
 reading ``read`` returns, never on the simulated table; the hard loop calls
 :meth:`SimPlantDriver.mark_run_start` at each run start, from which the faults
 are timed by default.  Without faults the reading is the plant's own array and
@@ -21,16 +21,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-
-from drivers.base import (
-    MEAS_TABLE_ACCEL,
-    MEAS_TABLE_DISP,
-    MEASUREMENT_SIZE,
-    CompiledIo,
-    Driver,
-)
-from drivers.sim.faults import FaultInjector
-from drivers.sim.layout import (
+from nsbc_rt.drivers.sim.faults import FaultInjector
+from nsbc_rt.drivers.sim.layout import (
     R_ACTUATOR_FORCE,
     R_DELAYED_DRIVE,
     R_EFFECTIVE_DRIVE,
@@ -49,9 +41,17 @@ from drivers.sim.layout import (
     RS_Z2,
     STOREY_REPORTS,
 )
-from drivers.sim.plant import Plant, advance_numba
+from nsbc_rt.drivers.sim.plant import Plant, advance_recording_numba
+
 from nsbc_rt.config import PlantConfig, SystemParams
 from nsbc_rt.errors import ConfigError
+from nsbc_rt.hardware.driver import (
+    MEAS_TABLE_ACCEL,
+    MEAS_TABLE_DISP,
+    MEASUREMENT_SIZE,
+    CompiledIo,
+    Driver,
+)
 
 if TYPE_CHECKING:
     from nsbc_rt.config import Config
@@ -62,7 +62,7 @@ _REC_REPORT = 1
 
 
 class SimPlantDriver(Driver):
-    """Driver backend that runs the nonlinear plant of :mod:`drivers.sim.plant`.
+    """Driver backend that runs the nonlinear plant of :mod:`nsbc_rt.drivers.sim.plant`.
 
     Parameters
     ----------
@@ -108,13 +108,13 @@ class SimPlantDriver(Driver):
             self._measurement = self.plant.measurement
 
     @classmethod
-    def from_config(cls, cfg: Config, **kwargs: object) -> SimPlantDriver:
-        """A driver for a loaded :class:`~nsbc_rt.config.Config`.
-
-        ``kwargs`` (``record_samples``, ``kernel``) are passed through.
-        """
-        return cls(system=cfg.system, plant=cfg.plant, sample_rate_hz=cfg.sample_rate_hz,
-                   **kwargs)  # type: ignore[arg-type]
+    def from_config(cls, config: Config, *, plant: PlantConfig | None = None,
+                    record_samples: int = 0, kernel: str = "numba") -> SimPlantDriver:
+        """The simulated plant of a loaded :class:`~nsbc_rt.config.Config` (``[system]``,
+        ``[plant]``, ``[loop]``); ``plant`` replaces ``[plant]`` (what-if runs)."""
+        return cls(system=config.system, plant=config.plant if plant is None else plant,
+                   sample_rate_hz=config.sample_rate_hz, record_samples=record_samples,
+                   kernel=kernel)
 
     # ------------------------------------------------------------------ per sample
     def read(self) -> np.ndarray:
@@ -150,7 +150,7 @@ class SimPlantDriver(Driver):
     def prewarm(self) -> None:
         """Run the plant's step on a scratch copy, holding the last drive.
 
-        Real-time: see :meth:`drivers.sim.plant.Plant.advance_shadow`; the plant,
+        Real-time: see :meth:`nsbc_rt.drivers.sim.plant.Plant.advance_shadow`; the plant,
         its recording and its faults are untouched.
         """
         self.plant.advance_shadow(self._last_drive)
@@ -158,27 +158,29 @@ class SimPlantDriver(Driver):
     def compiled_io(self) -> CompiledIo | None:
         """The plant's compiled step as the loop's I/O, when ``write`` is nothing more.
 
-        None with injected faults, with a recording (``record_samples > 0``)
-        or with the Python kernel: their per-sample work is Python.  Not per
-        sample.
+        The kernel records into the driver's recording as :meth:`write` does.
+        None with injected faults or with the Python kernel: their per-sample
+        work is Python.  Not per sample.
         """
         plant = self.plant
-        if self.faults is not None or self.record_capacity > 0 or plant.kernel != "numba":
+        if self.faults is not None or plant.kernel != "numba":
             return None
-        return CompiledIo(advance=advance_numba, buffer=plant.buffer,
-                          measurement=self._measurement, sample=lambda: plant.sample_index,
-                          budget=plant.compiled_budget, commit=self._commit_compiled)
+        return CompiledIo(advance=advance_recording_numba, buffer=plant.buffer,
+                          record=self._record, measurement=self._measurement,
+                          sample=lambda: plant.sample_index, budget=plant.compiled_budget,
+                          commit=self._commit_compiled)
 
     def _commit_compiled(self, samples: int, last_drive_m: float) -> None:
         """``samples`` were advanced by the compiled kernel (not per sample)."""
         self.plant.sample_index += int(samples)
+        self._recorded = max(self._recorded, min(self.record_capacity, self.plant.sample_index))
         self._last_drive = float(last_drive_m)
 
     def mark_run_start(self) -> None:
         """A run starts at the current sample: time the faults from here (if any).
 
         With ``[plant.faults] time_base = "run"`` every fault is (re-)armed
-        relative to this sample; see :mod:`drivers.sim.faults`.  Not per sample;
+        relative to this sample; see :mod:`nsbc_rt.drivers.sim.faults`.  Not per sample;
         no allocation beyond Python floats.
         """
         if self.faults is not None:

@@ -33,7 +33,7 @@ A frozen sample counter is a timeout whatever the values.
 Times
 -----
 All times are seconds since the run start (``time_base = "run"``: the sample at
-which the hard loop calls :meth:`drivers.base.Driver.mark_run_start`, re-armed at
+which the hard loop calls :meth:`nsbc_rt.hardware.driver.Driver.mark_run_start`, re-armed at
 every run start, nothing before the first) or since the driver's sample 0
 (``time_base = "driver"``).  A fault starting at ``at_s`` first affects the
 reading of (run or driver) sample ``n0 = round(at_s fs)`` and lasts
@@ -54,8 +54,8 @@ import math
 import numpy as np
 from numba import njit
 
-from drivers.base import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, MEASUREMENT_SIZE
 from nsbc_rt.config import FaultInjection
+from nsbc_rt.hardware.driver import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, MEASUREMENT_SIZE
 
 # --------------------------------------------------------------------------- buffer layout
 # windows [start, end) in driver samples (float; inf: never)

@@ -1,6 +1,6 @@
 """Memory layout and parameter packing of the plant simulator's kernel buffer.
 
-The kernel of :mod:`drivers.sim.plant` works on one flat float64 buffer:
+The kernel of :mod:`nsbc_rt.drivers.sim.plant` works on one flat float64 buffer:
 packed parameters (``P_*``, per storey ``SP_*``), then the integrated state
 (``X_*``, ``XS_*``), bookkeeping (``XB_*``), the drive history, scratch, the
 per-sample report (``R_*``, ``RS_*``; it starts with the driver's measurement)
@@ -13,9 +13,9 @@ import math
 
 import numpy as np
 
-from drivers.base import MEASUREMENT_SIZE
 from nsbc_rt.config import PlantConfig, StoreySpring, SystemParams
 from nsbc_rt.errors import ConfigError
+from nsbc_rt.hardware.driver import MEASUREMENT_SIZE
 
 # --------------------------------------------------------------------------- parameter layout
 P_TABLE_MASS = 0          # m0 [kg]
@@ -86,7 +86,7 @@ XB_IN_CONTACT = 1         # 1.0 while the table is held at an end stop
 BOOK_STATES = 2
 
 # --------------------------------------------------------------------------- report layout
-# report[0:MEASUREMENT_SIZE] is the measurement (layout MEAS_* of drivers.base)
+# report[0:MEASUREMENT_SIZE] is the measurement (layout MEAS_* of nsbc_rt.hardware.driver)
 R_TABLE_ACCEL_TRUE = MEASUREMENT_SIZE + 0   # [m/s^2]
 R_TABLE_DISP_TRUE = MEASUREMENT_SIZE + 1    # [m]
 R_TABLE_VEL = MEASUREMENT_SIZE + 2          # [m/s]

@@ -30,18 +30,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
-from numba.extending import register_jitable
-
-from drivers.base import (
-    MEAS_SAMPLE,
-    MEAS_STATUS,
-    MEAS_TABLE_ACCEL,
-    MEAS_TABLE_DISP,
-    MEASUREMENT_SIZE,
-    STATUS_STROKE_LIMIT,
-)
-from drivers.sim.layout import (
+from nsbc_rt.drivers.sim.layout import (
     NOISE_ROWS,
     P_ACCEL_NOISE,
     P_DELAY_SAMPLES,
@@ -121,9 +110,20 @@ from drivers.sim.layout import (
     report_size,
     split_delay,
 )
-from drivers.sim.table_effects import bearing_force, mode_damping, table_drive
+from nsbc_rt.drivers.sim.table_effects import bearing_force, mode_damping, table_drive
+from numba import njit
+from numba.extending import register_jitable
+
 from nsbc_rt.config import PlantConfig, SystemParams
 from nsbc_rt.errors import ConfigError
+from nsbc_rt.hardware.driver import (
+    MEAS_SAMPLE,
+    MEAS_STATUS,
+    MEAS_TABLE_ACCEL,
+    MEAS_TABLE_DISP,
+    MEASUREMENT_SIZE,
+    STATUS_STROKE_LIMIT,
+)
 
 # --------------------------------------------------------------------------- the dynamics
 # The per-sample advance is written once, on a plain indexable sequence: a
@@ -430,6 +430,25 @@ advance_numba = njit(cache=True, error_model="numpy")(_advance_impl)
 #: the plain-Python reference with the same signature (run it on a list of floats)
 advance_python = _advance_impl
 
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def advance_recording_numba(buf: np.ndarray, record: np.ndarray, sample: int,
+                            drive: float) -> None:
+    """:func:`advance_numba`, after storing sample ``sample`` in ``record`` if it has its row.
+
+    Row ``sample`` of ``record`` receives the drive u[k] in column 0 and the
+    report of sample k (measurement first, layout ``R_*``) after it, exactly
+    as ``SimPlantDriver.write`` records it; a record with fewer rows records
+    nothing more.  Real-time: no allocation.
+    """
+    if 0 <= sample < record.shape[0]:
+        out = _count(buf, P_OFF_OUT)
+        row = record[sample]
+        row[0] = drive
+        for i in range(record.shape[1] - 1):
+            row[1 + i] = buf[out + i]
+    advance_numba(buf, sample, drive)
+
 KERNELS = ("numba", "python")
 
 
@@ -563,7 +582,7 @@ class Plant:
 
         Runs the same kernel on the same data as :meth:`advance` would, so its
         code and data are in the caches for the real call (see
-        :meth:`drivers.base.Driver.prewarm`).  Real-time: copies the state
+        :meth:`nsbc_rt.hardware.driver.Driver.prewarm`).  Real-time: copies the state
         into a preallocated scratch buffer, no allocation.
         """
         if self._python:

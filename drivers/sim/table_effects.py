@@ -1,17 +1,15 @@
 """Table/actuator effects of ``[plant.table]`` as kernel helpers (docs/TABLE_EFFECTS.md).
 
-Inlined into the plant kernel of :mod:`drivers.sim.plant` by numba (and run as
+Inlined into the plant kernel of :mod:`nsbc_rt.drivers.sim.plant` by numba (and run as
 plain Python by its reference); they read the packed parameters ``P_MODE_*``,
-``P_BEARING_*`` of :mod:`drivers.sim.layout` from the kernel buffer.
+``P_BEARING_*`` of :mod:`nsbc_rt.drivers.sim.layout` from the kernel buffer.
 """
 
 from __future__ import annotations
 
 import math
 
-from numba.extending import register_jitable
-
-from drivers.sim.layout import (
+from nsbc_rt.drivers.sim.layout import (
     P_BEARING_FRICTION,
     P_BEARING_VEL,
     P_MODE_ENABLED,
@@ -20,6 +18,7 @@ from drivers.sim.layout import (
     P_MODE_ZETA_SMALL,
     X_ACT_DRIVE,
 )
+from numba.extending import register_jitable
 
 
 @register_jitable

@@ -27,7 +27,7 @@ class CanConfig:
         python-can bus settings (``can.Bus(interface=..., channel=..., bitrate=...,
         fd=...)``); any python-can interface: ``socketcan``, ``pcan``, ``kvaser``,
         ``vector``, ``virtual``, or ``nsbc_ipc`` (the cross-process bus of
-        :mod:`drivers.canbus`, channel = the broker's socket path).
+        :mod:`nsbc_rt.drivers.canbus`, channel = the broker's socket path).
     bus_options
         Further keyword options for ``can.Bus`` (``[driver.can.bus_options]``).
     dbc

@@ -57,8 +57,8 @@ class FaultInjection:
     Each fault starts at ``*_at_s`` [s] (absent or ``inf``: never) and lasts
     ``*_duration_s`` [s] (default ``inf``: for ever), both rounded to whole
     samples (a duration is at least one sample).  The faults act on the
-    *reading* the driver delivers (``MEAS_*`` of :mod:`drivers.base`), never on
-    the simulated table itself; see :mod:`drivers.sim.faults` for what each one
+    *reading* the driver delivers (``MEAS_*`` of :mod:`nsbc_rt.hardware.driver`), never on
+    the simulated table itself; see :mod:`nsbc_rt.drivers.sim.faults` for what each one
     looks like to the loop and what the supervisor can detect.
 
     Attributes

@@ -12,8 +12,15 @@ from nsbc_rt.config.section import Section
 
 @dataclass(frozen=True)
 class RealtimeConfig:
-    """Real-time switches of the hard loop (``[realtime]``); see
-    :class:`nsbc_rt.rt.loop.RtSettings`.
+    """Real-time switches of the hard loop (``[realtime]``); each can be turned off, and
+    :func:`nsbc_rt.rt.loop.apply_rt_hygiene` turns a refusal into a warning.
+
+    ``sched_fifo_priority``: SCHED_FIFO priority 1-99, 0 keeps SCHED_OTHER;
+    ``lock_memory``: ``mlockall(MCL_CURRENT | MCL_FUTURE)``; ``cpu``: the CPU to
+    pin the loop to, None leaves the affinity alone; ``timer_slack_ns`` [ns];
+    ``freeze_gc``: ``gc.collect(); gc.freeze(); gc.disable()`` while running;
+    ``spin_ns`` [ns]: how long before each deadline the loop stops sleeping and
+    spins.
 
     ``prewarm_ns`` [ns]: the loop wakes this long before each deadline (at most
     half a period) and runs the cycle's kernels on scratch copies of their
@@ -35,14 +42,6 @@ class RealtimeConfig:
     spin_ns: int = 20_000
     prewarm_ns: int = 80_000
     compiled_cycle: bool = True
-
-    @property
-    def settings(self):
-        """The :class:`~nsbc_rt.rt.loop.RtSettings` these switches describe."""
-        from nsbc_rt.rt.loop import RtSettings
-
-        return RtSettings(self.sched_fifo_priority, self.lock_memory, self.cpu,
-                          self.timer_slack_ns, self.freeze_gc, self.spin_ns)
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The RUNNING cycle, and the wait before it, compiled: many samples per call.
 
 With a driver whose per-sample I/O is itself a compiled kernel (the simulated
-plant, :meth:`drivers.base.Driver.compiled_io`), the hard loop can leave the
+plant, :meth:`nsbc_rt.hardware.driver.Driver.compiled_io`), the hard loop can leave the
 interpreter for whole stretches of a run.  :func:`running_chunk` then does,
 for up to ``max_cycles`` samples, exactly what
 :meth:`~nsbc_rt.service.hardloop.HardLoop.run` and ``cycle`` do in Python for
@@ -42,10 +42,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, types
 
-from drivers.base import MEAS_SAMPLE, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
+from nsbc_rt.hardware.driver import MEAS_SAMPLE, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
+from nsbc_rt.rt.control_block import C_CMD_SEQ, C_MAX_CONSECUTIVE_OVERRUNS
 from nsbc_rt.rt.cycle import finish_sample, running_step
 from nsbc_rt.rt.ring import FIELD_INDEX
-from nsbc_rt.service.control import C_CMD_SEQ, C_MAX_CONSECUTIVE_OVERRUNS
 
 # libc's clock, called by symbol name (so the compiled code can be cached)
 _clock_gettime = types.ExternalFunction("clock_gettime",
@@ -72,7 +72,7 @@ R_LATENCY, R_START, R_TABLE_ACCEL, R_TABLE_DISP, R_DRIVE, R_FLAGS = range(6)
 RESULT_SIZE = 6
 
 CHUNK_DONE, CHUNK_COMMAND, CHUNK_TAIL = 0, 1, 2
-_RUNNING = 3  # nsbc_rt.service.states.State.RUNNING
+_RUNNING = 3  # nsbc_rt.rt.states.State.RUNNING
 _COMPUTE = FIELD_INDEX["compute_us"]
 
 
@@ -96,7 +96,7 @@ def _sleep_until(timespec: np.ndarray, target_ns: int) -> None:
 
 
 @njit(cache=True, nogil=True)
-def running_chunk(max_cycles, paced, pacer, advance, io_buffer, measurement,
+def running_chunk(max_cycles, paced, pacer, advance, io_buffer, io_record, measurement,
                   sos, zi, sections, gains, drive_history, history_pos, out,
                   supervisor_state, limits, reference, int_state, float_state, row,
                   ring_rows, ring_header, words, sample_rate_hz, result, timespec):
@@ -167,7 +167,7 @@ def running_chunk(max_cycles, paced, pacer, advance, io_buffer, measurement,
             result[R_FLAGS] = flags
             return CHUNK_TAIL, done
         int_state[I_K] = k + 1
-        advance(io_buffer, int_state[I_DRIVER_SAMPLE], drive)  # driver.write
+        advance(io_buffer, io_record, int_state[I_DRIVER_SAMPLE], drive)  # driver.write
         int_state[I_DRIVER_SAMPLE] += 1
         float_state[F_PREV_DRIVE] = float_state[F_LAST_DRIVE]
         float_state[F_LAST_DRIVE] = drive

@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from nsbc_rt.rt.control_block import C_HEARTBEAT, C_MISSED, C_OVERRUNS, C_SAMPLE
 from nsbc_rt.rt.controller import (
     OUT_MODEL_ACCEL,
     OUT_SIGMA,
@@ -35,7 +36,6 @@ from nsbc_rt.rt.controller import (
 )
 from nsbc_rt.rt.ring import FIELD_INDEX, H_WRITE_COUNT
 from nsbc_rt.rt.supervisor import supervise, supervise_reference
-from nsbc_rt.service.control import C_HEARTBEAT, C_MISSED, C_OVERRUNS, C_SAMPLE
 
 # row fields (module constants: numba compiles them in)
 _SAMPLE = FIELD_INDEX["sample"]

@@ -4,7 +4,7 @@
   monotonic clock: ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` up to a
   short spin margin before the deadline, then a bounded spin.  Absolute
   deadlines never drift (a relative ``sleep(T)`` drifts ~30 us per call on this
-  machine, NOTES.md section 3), and the spin stays short because a SCHED_FIFO
+  machine), and the spin stays short because a SCHED_FIFO
   thread that spins a whole period is throttled for ~50 ms.
 * :func:`apply_rt_hygiene` asks the OS for what a hard loop wants: SCHED_FIFO,
   ``mlockall``, CPU affinity, 1 ns timer slack, the garbage collector frozen
@@ -22,7 +22,7 @@ import ctypes.util
 import gc
 import os
 import time
-from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
@@ -35,6 +35,9 @@ class _Timespec(ctypes.Structure):
     _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
 
 
+if TYPE_CHECKING:
+    from nsbc_rt.config import RealtimeConfig
+
 _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 _clock_nanosleep = getattr(_libc, "clock_nanosleep", None)
 if _clock_nanosleep is not None:
@@ -43,36 +46,8 @@ if _clock_nanosleep is not None:
     _clock_nanosleep.restype = ctypes.c_int
 
 
-@dataclass(frozen=True)
-class RtSettings:
-    """Real-time switches of the hard loop (each can be turned off).
-
-    Attributes
-    ----------
-    sched_fifo_priority
-        SCHED_FIFO priority 1-99; 0 keeps SCHED_OTHER.
-    lock_memory
-        ``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page faults in the loop.
-    cpu
-        CPU to pin the loop to; ``None`` leaves the affinity alone.
-    timer_slack_ns
-        Timer slack of the loop thread [ns] (1: wake-ups on time even without FIFO).
-    freeze_gc
-        ``gc.collect(); gc.freeze(); gc.disable()`` while running.
-    spin_ns
-        How long before each deadline the loop stops sleeping and spins [ns].
-    """
-
-    sched_fifo_priority: int = 80
-    lock_memory: bool = True
-    cpu: int | None = None
-    timer_slack_ns: int = 1
-    freeze_gc: bool = True
-    spin_ns: int = 20_000
-
-
-def apply_rt_hygiene(settings: RtSettings) -> list[str]:
-    """Apply ``settings`` to the calling process; return one warning per refusal.
+def apply_rt_hygiene(settings: RealtimeConfig) -> list[str]:
+    """Apply ``[realtime]`` to the calling process; return one warning per refusal.
 
     Not real-time: called once before the loop starts.
     """
@@ -108,7 +83,7 @@ def apply_rt_hygiene(settings: RtSettings) -> list[str]:
     return warnings
 
 
-def release_rt_hygiene(settings: RtSettings) -> None:
+def release_rt_hygiene(settings: RealtimeConfig) -> None:
     """Undo the parts of :func:`apply_rt_hygiene` that matter outside the loop."""
     if settings.freeze_gc:
         gc.unfreeze()

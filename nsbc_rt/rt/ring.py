@@ -39,7 +39,7 @@ H_MAGIC, H_VERSION, H_CAPACITY, H_WIDTH, H_WRITE_COUNT, H_RUN_ID = range(6)
 SAMPLE_FIELDS = (
     "sample",            # sample counter k since the start of the run [-]
     "time_s",            # k / fs [s]
-    "state",             # daemon state code (see nsbc_rt.service.states) [-]
+    "state",             # daemon state code (see nsbc_rt.rt.states) [-]
     "reference_accel",   # r_acc [m/s^2]
     "reference_vel",     # r_vel [m/s]
     "reference_disp",    # r_disp [m]

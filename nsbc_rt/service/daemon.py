@@ -32,11 +32,11 @@ from nsbc_rt.config import Config, load_config
 from nsbc_rt.control.design import CONTROLLER_MODES, design_from_config
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.records.capability import check_capability, drive_limits, table_limits
+from nsbc_rt.rt import control_block as cb
 from nsbc_rt.rt.controller import pack_design
 from nsbc_rt.rt.ring import EventRing, SampleRing
+from nsbc_rt.rt.states import Command, State
 from nsbc_rt.rt.supervisor import describe_flags
-from nsbc_rt.service import control as cb
-from nsbc_rt.service.states import Command, State
 from nsbc_rt.service.systemd import notify
 from nsbc_rt.service.zenoh_session import close_session
 

@@ -7,7 +7,7 @@ driver's blocking ``read()``.  With a driver whose I/O is a compiled kernel
 run in compiled stretches of up to 60 ms, waits included
 (:mod:`nsbc_rt.rt.compiled_cycle`); everything else goes through
 :meth:`HardLoop.cycle`.  Commands arrive through the
-:class:`~nsbc_rt.service.control.ControlBlock` (one integer compare per
+:class:`~nsbc_rt.rt.control_block.ControlBlock` (one integer compare per
 sample); every sample goes into the :class:`~nsbc_rt.rt.ring.SampleRing`;
 rare events (state changes, faults) go into the
 :class:`~nsbc_rt.rt.ring.EventRing`.  The telemetry and logger processes read
@@ -30,17 +30,18 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from drivers.base import (
+from nsbc_rt.config import Config, load_config
+from nsbc_rt.errors import NsbcError
+from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
     MEAS_TABLE_ACCEL,
     MEAS_TABLE_DISP,
     CompiledIo,
     Driver,
-    open_driver,
 )
-from nsbc_rt.config import Config, load_config
-from nsbc_rt.errors import NsbcError
+from nsbc_rt.hardware.registry import open_driver
 from nsbc_rt.rt import compiled_cycle as cc
+from nsbc_rt.rt import control_block as cb
 from nsbc_rt.rt.controller import NsbcController
 from nsbc_rt.rt.cycle import (
     finish_sample,
@@ -51,9 +52,8 @@ from nsbc_rt.rt.cycle import (
 from nsbc_rt.rt.loop import Pacer, apply_rt_hygiene, release_rt_hygiene
 from nsbc_rt.rt.ramp import RampDown
 from nsbc_rt.rt.ring import FIELD_INDEX, N_FIELDS, EventRing, SampleRing
+from nsbc_rt.rt.states import Command, IllegalTransitionError, State, next_state
 from nsbc_rt.rt.supervisor import Supervisor, describe_flags
-from nsbc_rt.service import control as cb
-from nsbc_rt.service.states import Command, IllegalTransitionError, State, next_state
 
 _F = FIELD_INDEX
 _COMPUTE = FIELD_INDEX["compute_us"]
@@ -289,7 +289,7 @@ class HardLoop:
         """Run this cycle's kernels on scratch copies shortly before the deadline.
 
         Real-time: no allocation, no I/O; nothing observable changes (the
-        driver's :meth:`~drivers.base.Driver.prewarm`, then the controller and
+        driver's :meth:`~nsbc_rt.hardware.driver.Driver.prewarm`, then the controller and
         supervisor stepped on copies of their states, then a row pushed into a
         scratch ring).  The cycle after the deadline then starts with warm
         caches; docs/BENCHMARKS.md (c) measures what that is worth.
@@ -402,7 +402,7 @@ class HardLoop:
     def _chunk_arguments(self, io: CompiledIo, step_arrays: tuple, reference) -> tuple:
         """:func:`~nsbc_rt.rt.compiled_cycle.running_chunk`'s arguments after
         ``max_cycles, paced``: the same objects for a whole run.  Not per sample."""
-        return (self._pacer_state, io.advance, io.buffer, io.measurement, *step_arrays,
+        return (self._pacer_state, io.advance, io.buffer, io.record, io.measurement, *step_arrays,
                 reference, self._int_state, self._float_state, self.row, self._ring_rows,
                 self._ring_header, self._words, self.fs, self._chunk_result, self._timespec)
 
@@ -506,9 +506,7 @@ def open_configured_driver(config: Config) -> Driver:
     """The driver the config names (``[driver] backend``, else ``[plant] backend``),
     through the registry; ``[driver]``'s backend options go in as keywords."""
     backend = config.driver.backend if config.driver is not None else config.plant.backend
-    options = config.driver.options() if config.driver is not None else {}
-    return open_driver(backend, system=config.system, plant=config.plant,
-                       sample_rate_hz=config.sample_rate_hz, **options)
+    return open_driver(backend, config)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -532,14 +530,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             loop.sigterm = True
 
         signal.signal(signal.SIGTERM, on_term)
-        warnings = apply_rt_hygiene(config.realtime.settings)
+        warnings = apply_rt_hygiene(config.realtime)
         for warning in warnings:
             print(f"nsbc-rt hardloop: warning: {warning}", file=sys.stderr)
         loop.emit("loop_ready", warnings=warnings, pid=os.getpid())
         try:
             loop.run()
         finally:
-            release_rt_hygiene(config.realtime.settings)
+            release_rt_hygiene(config.realtime)
     control.close()
     samples.close()
     events.close()

@@ -84,7 +84,7 @@ from nsbc_rt.service.mcap_read import (
 )
 
 _STATE = FIELD_INDEX["state"]
-#: states of the rows that belong to a run (nsbc_rt.service.states: RUNNING, RAMP_DOWN)
+#: states of the rows that belong to a run (nsbc_rt.rt.states: RUNNING, RAMP_DOWN)
 _RUN_STATES = (3.0, 4.0)
 log = logging.getLogger(__name__)
 

@@ -1,8 +1,8 @@
 """``nsbc-rt plant``: the simulated table as a node on a CAN bus (hardware in the loop).
 
-The process runs the nonlinear plant simulator (:class:`drivers.sim.plant.Plant`,
+The process runs the nonlinear plant simulator (:class:`nsbc_rt.drivers.sim.plant.Plant`,
 the same delay and noise as ``simulate`` and the ``sim`` backend) behind the
-table's CAN gateway (:class:`drivers.can.gateway.Gateway`), paced by its own clock
+table's CAN gateway (:class:`nsbc_rt.drivers.can.gateway.Gateway`), paced by its own clock
 at the config's sample rate: every period it takes the newest drive frame, advances
 the plant and sends the sensor frames.  Its watchdog ramps the output to zero when
 the controller goes quiet.  The bus is the config's ``[driver.can]`` (the daemon's
@@ -69,11 +69,11 @@ def _can_config(config, args: argparse.Namespace):
 
 def run_plant_node(args: argparse.Namespace) -> int:
     """Run the node until SIGTERM/SIGINT or ``--duration``; print the counters."""
-    from drivers.can.backend import open_bus
-    from drivers.can.gateway import G_TRIPS, Gateway, GatewayFaults
-    from drivers.can.protocol import load_protocol
-    from drivers.sim.plant import Plant
     from nsbc_rt.config import load_config
+    from nsbc_rt.drivers.can.backend import open_bus
+    from nsbc_rt.drivers.can.gateway import G_TRIPS, Gateway, GatewayFaults
+    from nsbc_rt.drivers.can.protocol import load_protocol
+    from nsbc_rt.drivers.sim.plant import Plant
     from nsbc_rt.rt.loop import Pacer, apply_rt_hygiene, release_rt_hygiene
 
     config = load_config(args.config)
@@ -95,7 +95,7 @@ def run_plant_node(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    settings = config.realtime.settings
+    settings = config.realtime
     if settings.sched_fifo_priority > 1:  # one below the hard loop: the controller wins a tie
         settings = dataclasses.replace(settings,
                                        sched_fifo_priority=settings.sched_fifo_priority - 1)

@@ -16,8 +16,8 @@ import numpy as np
 from nsbc_rt.config import parse_config
 from nsbc_rt.errors import NsbcError
 from nsbc_rt.metrics import fourier_similarity, time_similarity
+from nsbc_rt.rt.states import State
 from nsbc_rt.service.mcap_read import LogReadError, read_run, run_parts
-from nsbc_rt.service.states import State
 
 
 class RunLogError(NsbcError, FileNotFoundError):

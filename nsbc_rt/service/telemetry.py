@@ -38,10 +38,10 @@ import zenoh
 
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.metrics import fourier_similarity
+from nsbc_rt.rt import control_block as cb
 from nsbc_rt.rt.ring import FIELD_INDEX, SAMPLE_FIELDS, EventRing, SampleRing
-from nsbc_rt.service import control as cb
+from nsbc_rt.rt.states import State
 from nsbc_rt.service import zenoh_config as zc
-from nsbc_rt.service.states import State
 from nsbc_rt.service.telemetry_codec import (
     ENCODING_VERSION,
     JSON_ENCODING,
@@ -192,7 +192,7 @@ class TelemetryPublisher:
         Rig name (``nsbc/<rig>/...``).
     samples, events, control
         The attached sample ring, and optionally the event ring and the
-        daemon's :class:`~nsbc_rt.service.control.ControlBlock` (state, progress).
+        daemon's :class:`~nsbc_rt.rt.control_block.ControlBlock` (state, progress).
     start
         ``"oldest"``: begin with the oldest row the ring still holds;
         ``"latest"``: only rows pushed from now on.

@@ -23,10 +23,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.base import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, open_driver
 from nsbc_rt.config import Config
 from nsbc_rt.control.design import design_from_config
 from nsbc_rt.errors import NsbcError
+from nsbc_rt.hardware.driver import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
+from nsbc_rt.hardware.registry import open_driver
 from nsbc_rt.rt.controller import NsbcController
 from nsbc_rt.sysid.excitation import Excitation
 
@@ -85,9 +86,7 @@ def acquire_in_process(config: Config, excitation: Excitation, *, model: str | N
     accel = np.zeros(n)
     r_acc, r_vel, r_disp = excitation.accel_mps2, excitation.vel_mps, excitation.disp_m
     backend = config.plant.backend
-    with open_driver(backend, system=config.system, plant=config.plant,
-                     sample_rate_hz=config.sample_rate_hz, record_samples=n,
-                     kernel=kernel) as driver:
+    with open_driver(backend, config, record_samples=n, kernel=kernel) as driver:
         read, write, step = driver.read, driver.write, controller.step
         for k in range(n):
             measurement = read()
@@ -131,10 +130,10 @@ def acquire_through_daemon(config: Config, excitation: Excitation, *,
     AcquisitionError
         If the run ends in FAULT or its log lacks samples.
     """
+    from nsbc_rt.rt.states import State
     from nsbc_rt.service.client import DaemonClient
     from nsbc_rt.service.mcap_read import read_run
     from nsbc_rt.service.report import wait_for_log
-    from nsbc_rt.service.states import State
 
     model = model or default_model(config)
     with DaemonClient(config.daemon, wait_s=wait_s) as client:
