@@ -17,9 +17,10 @@ For each rate (1 kHz and 5 kHz by default), one after the other:
    same time* as the loop, each pinned to its own CPU, swapping CPUs from
    round to round.  This VM's host noise changes several-fold from one minute
    to the next, while two cyclictest threads on the two vCPUs see the same
-   noise within ~10 % in every 10 s window (docs/BENCHMARKS.md (c), session
-   4): run side by side, the two measure the same host.  ``alternate`` runs
-   them one after the other instead (the method of sessions 1-3).
+   noise within ~10 % in every 10 s window (docs/BENCHMARKS.md (c), "Why
+   cyclictest runs at the same time as the loop"): run side by side, the two
+   measure the same host.  ``alternate`` runs them one after the other
+   instead, 60 s each.
 
 Then (3) one more run at 5 kHz with the daemon's telemetry and logger processes
 (``python -m nsbc_rt.service.telemetry`` / ``python -m nsbc_rt.service.mcap_log``,

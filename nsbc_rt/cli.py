@@ -71,7 +71,8 @@ def _run_case(job: tuple) -> dict:
     if plots_dir is not None:
         from nsbc_rt.plots import plot_run
 
-        summary["plots"] = [str(p) for p in plot_run(result, plots_dir)]
+        summary["plots"] = [str(p) for p in plot_run(result, plots_dir,
+                                                     band_hz=config.metrics.band_hz)]
     return summary
 
 
@@ -151,7 +152,16 @@ def cmd_stability(args: argparse.Namespace) -> int:
     if args.sweep:
         from nsbc_rt.control.sweep import print_sweep, run_sweep_command
 
-        result = run_sweep_command(config, args.model, args.frf, args.scales, args.plots)
+        swept = run_sweep_command(config, args.model, args.frf, args.scales)
+        result = swept.summary()
+        if args.plots:
+            from nsbc_rt.plots import plot_stability, plot_sweep_margins
+
+            out_dir = Path(args.plots)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            result["plots"] = [
+                str(plot_stability(swept.highlights(), out_dir / "sweep_nyquist.png")),
+                str(plot_sweep_margins(swept, out_dir / "sweep_margins.png"))]
         if args.json:
             print(json.dumps(result))
         else:
@@ -245,7 +255,7 @@ def cmd_daemon(args: argparse.Namespace) -> int:
 
 def cmd_plant(args: argparse.Namespace) -> int:
     """The simulated table as a node on a CAN bus (hardware in the loop)."""
-    from nsbc_rt.service.plant_node import run_plant_node
+    from nsbc_rt.drivers.sim.can_node import run_plant_node
 
     return run_plant_node(args)
 
@@ -401,7 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     dmn.set_defaults(func=cmd_daemon)
 
     from nsbc_rt.drivers.canbus.broker import add_arguments as canbus_arguments
-    from nsbc_rt.service.plant_node import add_arguments as plant_arguments
+    from nsbc_rt.drivers.sim.can_node import add_arguments as plant_arguments
 
     plant = sub.add_parser("plant", help="the simulated table as a CAN node (HIL)",
                            description="Run the simulated plant behind its CAN gateway, "
@@ -468,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_record_parser(sub, DEFAULT_CONFIG)
 
-    from nsbc_rt.sysid.command import add_parser as add_identify
+    from nsbc_rt.commands.identify import add_parser as add_identify
 
     add_identify(sub, DEFAULT_CONFIG)
     return parser

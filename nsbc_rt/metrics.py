@@ -56,7 +56,7 @@ def time_similarity(reference: np.ndarray, measured: np.ndarray) -> float:
 
 
 def fourier_similarity(reference: np.ndarray, measured: np.ndarray, sample_rate_hz: float,
-                       band_hz: tuple[float, float] = (0.1, 20.0)) -> float:
+                       band_hz: tuple[float, float]) -> float:
     """S_f of eq 25 [%]: similarity of the Fourier amplitude spectra in a band.
 
     Parameters
@@ -67,7 +67,9 @@ def fourier_similarity(reference: np.ndarray, measured: np.ndarray, sample_rate_
         Sample rate [Hz].
     band_hz
         (low, high) [Hz]; bins with ``low <= f <= high`` count (edges inclusive
-        up to :data:`BAND_EDGE_RTOL`).  The paper uses 0.1-20 Hz.
+        up to :data:`BAND_EDGE_RTOL`).  Callers pass the config's
+        ``[metrics] band_hz`` (:class:`nsbc_rt.config.MetricsConfig`; the
+        paper's 0.1-20 Hz by default).
 
     Returns
     -------

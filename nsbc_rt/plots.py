@@ -27,12 +27,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from nsbc_rt.metrics import fourier_amplitude  # noqa: E402
+
 if TYPE_CHECKING:  # pragma: no cover
     from nsbc_rt.control.stability import StabilityResult
     from nsbc_rt.simulate import RunResult
 
-#: band marked on the Fourier spectra by default: the S_f band of the paper (Sec. 3.1.2) [Hz]
-FOURIER_BAND_HZ = (0.1, 20.0)
 #: frequency axis of the Fourier spectra [Hz]
 FOURIER_XLIM_HZ = (0.05, 50.0)
 #: frequency axis of |G_e/r| (above ~100 Hz only the delays matter) [Hz]
@@ -40,18 +40,6 @@ ERROR_XLIM_HZ = (1e-2, 1e2)
 DPI = 120
 REFERENCE_STYLE = {"color": "0.45", "lw": 1.0, "label": "reference"}
 TABLE_STYLE = {"color": "tab:red", "lw": 0.8, "label": "table"}
-
-
-def _fourier_amplitude(signal: np.ndarray, sample_rate_hz: float
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """dt |rfft| [m/s for m/s^2]; the metrics module's if it is there."""
-    try:
-        from nsbc_rt.metrics import fourier_amplitude
-    except ImportError:  # pragma: no cover - metrics.py is part of the package
-        x = np.asarray(signal, dtype=float)
-        return (np.fft.rfftfreq(x.size, 1.0 / sample_rate_hz),
-                np.abs(np.fft.rfft(x)) / sample_rate_hz)
-    return fourier_amplitude(signal, sample_rate_hz)
 
 
 def run_stem(result: RunResult) -> str:
@@ -86,8 +74,8 @@ def _panel_time(ax, result: RunResult) -> None:
 
 
 def _panel_fourier(ax, result: RunResult, band_hz: tuple[float, float]) -> None:
-    f_r, a_r = _fourier_amplitude(result.reference_accel, result.sample_rate_hz)
-    f_y, a_y = _fourier_amplitude(result.table_accel, result.sample_rate_hz)
+    f_r, a_r = fourier_amplitude(result.reference_accel, result.sample_rate_hz)
+    f_y, a_y = fourier_amplitude(result.table_accel, result.sample_rate_hz)
     # log-log: drop the 0 Hz bin
     ax.loglog(f_r[1:], a_r[1:], **REFERENCE_STYLE)
     ax.loglog(f_y[1:], a_y[1:], **TABLE_STYLE)
@@ -132,8 +120,8 @@ def _panel_storeys(ax, drift: np.ndarray, shear: np.ndarray) -> None:
     ax.grid(True, alpha=0.3)
 
 
-def plot_run(result: RunResult, out_dir: str | Path, stem: str | None = None,
-             band_hz: tuple[float, float] = FOURIER_BAND_HZ) -> list[Path]:
+def plot_run(result: RunResult, out_dir: str | Path, stem: str | None = None, *,
+             band_hz: tuple[float, float]) -> list[Path]:
     """One closed-loop run as a figure like the paper's Figures 7-10.
 
     Parameters
@@ -149,7 +137,8 @@ def plot_run(result: RunResult, out_dir: str | Path, stem: str | None = None,
     stem
         File stem; default :func:`run_stem`, e.g. ``nsbc_LM1_0.80``.
     band_hz
-        Band marked on the Fourier spectra, the S_f band [Hz].
+        Band marked on the Fourier spectra: the band of the run's S_f, the
+        config's ``[metrics] band_hz`` [Hz].
 
     Returns
     -------
@@ -252,31 +241,48 @@ def plot_stability(results: Sequence[StabilityResult], out_path: str | Path) -> 
     return _save(fig, Path(out_path))
 
 
-def plot_log(run: dict, out_dir: str | Path) -> list[Path]:
+def plot_log(run: dict, out_dir: str | Path, *, band_hz: tuple[float, float], S_t: float,
+             S_f: float, metric_samples: int | None = None) -> list[Path]:
     """Figures of a daemon run from its log (see :func:`nsbc_rt.service.mcap_read.read_run`).
 
     A log holds what the hard loop saw, not the specimen's states, so the
     figure has (a) table acceleration vs reference, (b) their Fourier
     spectra, (c) the drive and its parts u_r / u_sigma and (d) the nonlinear
     signal sigma, over the samples the run spent RUNNING.
+
+    Parameters
+    ----------
+    run
+        The run as :func:`~nsbc_rt.service.mcap_read.read_run` returns it.
+    out_dir
+        Folder of the PNG (created if needed).
+    band_hz
+        The S_f band, marked on the Fourier spectra [Hz].
+    S_t, S_f
+        The run's similarities (eq 25) [%], shown in panel (b); the report
+        (:func:`~nsbc_rt.service.report.report_run`) computes them.
+    metric_samples
+        How many RUNNING samples, from the first, the metrics cover (panels
+        (a) and (b) show those); None: all of them.
+
+    Returns
+    -------
+    list of Path
+        The PNG written, ``run_<id>.png``.
     """
     from types import SimpleNamespace
 
-    from nsbc_rt.metrics import fourier_similarity, time_similarity
     from nsbc_rt.rt.states import State
 
-    running = run["state"] == State.RUNNING
-    fs = float(run["sample_rate_hz"])
-    reference = run["reference_accel"][running]
-    table = run["table_accel"][running]
-    view = SimpleNamespace(time_s=run["time_s"][running], reference_accel=reference,
-                           table_accel=table, sample_rate_hz=fs,
-                           S_t=time_similarity(reference, table),
-                           S_f=fourier_similarity(reference, table, fs))
+    shown = np.flatnonzero(run["state"] == State.RUNNING)[:metric_samples]
+    view = SimpleNamespace(time_s=run["time_s"][shown],
+                           reference_accel=run["reference_accel"][shown],
+                           table_accel=run["table_accel"][shown],
+                           sample_rate_hz=float(run["sample_rate_hz"]), S_t=S_t, S_f=S_f)
     fig = plt.figure(figsize=(13, 8), layout="constrained")
     grid = fig.add_gridspec(2, 3)
     _panel_time(fig.add_subplot(grid[0, :2]), view)
-    _panel_fourier(fig.add_subplot(grid[0, 2]), view, FOURIER_BAND_HZ)
+    _panel_fourier(fig.add_subplot(grid[0, 2]), view, band_hz)
     ax = fig.add_subplot(grid[1, :2])
     for name, color in (("drive", "black"), ("u_r", "tab:blue"), ("u_sigma", "tab:orange")):
         ax.plot(run["time_s"], 1000 * run[name], lw=0.7, color=color, label=name)

@@ -24,19 +24,17 @@ def cli() -> list[str]:
 def write_plan(path: Path, config, model: str = "LM1", scale: float = 1.0,
                window_s: tuple[float, float] = (0.0, 4.0), controller: str = "nsbc") -> int:
     """Write a daemon plan (design + synthetic reference) to ``path``; return its length."""
-    import numpy as np
-
     from nsbc_rt.config import ReferenceConfig
     from nsbc_rt.control.design import design_from_config
     from nsbc_rt.records.prepare import prepare_reference
     from nsbc_rt.records.synthetic import synthetic_record
     from nsbc_rt.rt.controller import pack_design
+    from nsbc_rt.rt.plan import save_plan
 
     reference = prepare_reference(synthetic_record(), config.sample_rate_hz, scale,
                                   ReferenceConfig(window_s=window_s, pad_after_s=1.0))
-    np.savez(path, **pack_design(design_from_config(config, controller, model)),
-             reference_accel=reference.accel_mps2, reference_vel=reference.vel_mps,
-             reference_disp=reference.disp_m)
+    save_plan(path, pack_design(design_from_config(config, controller, model)),
+              reference.accel_mps2, reference.vel_mps, reference.disp_m)
     return reference.accel_mps2.size
 
 
@@ -44,19 +42,20 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
                   samples_before: int = 50, kernel: str = "numba",
                   prewarm: bool = False, compiled: bool = False,
                   stop_at_sample: int | None = None) -> tuple[dict, list[dict]]:
-    """Load, arm and start a short synthetic run in an in-process, unpaced HardLoop.
+    """Load, arm and start a short synthetic run in an in-process HardLoop, unpaced.
 
-    Each cycle is called directly (no pacing); with ``prewarm`` the loop's
-    pre-warm runs before every cycle, as it does in the paced loop; with
-    ``compiled`` the RUNNING samples go through the compiled cycle in chunks
-    (``HardLoop.run_compiled_chunk``), when the driver offers it.  With
-    ``stop_at_sample`` a STOP command is posted once the run has played that
-    many reference samples (the next cycle handles it).  Returns the ring's
-    rows by field name and the events.
+    The hard loop's executor runs with no clock (``Pacing.NONE``); with
+    ``prewarm`` its pre-warm runs before every Python cycle, as it does in the
+    paced loop; with ``compiled`` the RUNNING samples go through the compiled
+    cycle in chunks, when the driver offers it.  With ``stop_at_sample`` a STOP
+    command is posted once the run has played that many reference samples (the
+    next cycle handles it).  Returns the ring's rows by field name and the
+    events.
     """
     import json
 
     from nsbc_rt.rt import control_block as cb
+    from nsbc_rt.rt.executor import Pacing
     from nsbc_rt.rt.ring import SAMPLE_FIELDS, EventRing, SampleRing
     from nsbc_rt.rt.states import Command, State
     from nsbc_rt.service.hardloop import HardLoop, open_configured_driver
@@ -69,31 +68,34 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
     try:
         with open_configured_driver(config) as driver:
             loop = HardLoop(config, driver, samples, events, control, kernel=kernel)
+            executor = loop.executor
+            executor.pacing = Pacing.NONE
+            executor.compiled = compiled and executor.compiled
             if compiled:
                 loop.warm_up()  # as the hard-loop process does before it reports ready
 
             def cycle() -> None:
                 if prewarm:
-                    loop.prewarm()
-                loop.cycle(0, 0)
+                    executor.prewarm()
+                executor.cycle(0, 0)
 
-            chunk = loop.chunk_cycles
+            chunk = executor.chunk_cycles
 
             def run_cycle() -> None:
-                if compiled and loop.state == State.RUNNING and loop._io is not None:
+                if compiled and executor.state == State.RUNNING and executor._io is not None:
                     # a chunk ends where the command is to be posted
-                    pending = stop_at_sample is not None and stop_at_sample > loop.k
-                    loop.chunk_cycles = min(chunk, stop_at_sample - loop.k) if pending else chunk
-                    loop.run_compiled_chunk(paced=False)
+                    pending = stop_at_sample is not None and stop_at_sample > executor.k
+                    executor.chunk_cycles = (min(chunk, stop_at_sample - executor.k)
+                                             if pending else chunk)
+                    executor.run_compiled_chunk(paced=False)
                 else:
                     cycle()
 
             def command(code: Command, argument: str = "") -> None:
-                control._write_text(cb._ARG, argument)
-                control.words[cb.C_CMD_CODE] = int(code)
-                control.words[cb.C_CMD_SEQ] += 1
+                control.post(code, argument)
                 cycle()
-                assert control.get(cb.C_ACK_OK) == 1, control._read_text(cb._REPLY)
+                ok, reply = control.answer()
+                assert ok, reply
 
             for _ in range(samples_before):
                 cycle()
@@ -103,14 +105,13 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
             if compiled:
                 from nsbc_rt.rt.compiled_cycle import running_chunk
 
-                assert loop._io is not None, "the driver offers no compiled I/O"
+                assert executor._io is not None, "the driver offers no compiled I/O"
                 # warm-up compiled the chunk for exactly these types: no dispatch per call
-                assert loop._chunk_call is not running_chunk
-            while loop.state in (State.RUNNING, State.RAMP_DOWN):
-                if stop_at_sample is not None and loop.k >= stop_at_sample:
+                assert executor._chunk_call is not running_chunk
+            while executor.running:
+                if stop_at_sample is not None and executor.k >= stop_at_sample:
                     stop_at_sample = None
-                    control.words[cb.C_CMD_CODE] = int(Command.STOP)
-                    control.words[cb.C_CMD_SEQ] += 1
+                    control.post(Command.STOP)
                 run_cycle()
             rows, _, dropped = samples.read(0)
             assert dropped == 0

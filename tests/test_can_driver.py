@@ -1,24 +1,35 @@
 """The CAN protocol (DBC, packers, CRC) and the CAN driver backend on python-can's
-in-process ``virtual`` interface (the driver does not know which interface it is on)."""
+in-process ``virtual`` interface (the driver does not know which interface it is on):
+its checks, and its lifecycle (the arm it refuses, the heartbeat's NodeState)."""
 
 from __future__ import annotations
 
 import itertools
+import time
+from pathlib import Path
 
 import can
 import cantools
 import numpy as np
 import pytest
+from nsbc_rt.drivers.can.backend import CanDriver
 from nsbc_rt.drivers.can.protocol import (
     DEFAULT_DBC,
     EXPECTED,
+    FAULT_STROKE_LIMIT,
+    FAULT_WATCHDOG,
+    NODE_ENABLED,
+    NODE_IDLE,
+    NODE_WATCHDOG,
     ProtocolError,
     crc8_sae_j1850,
+    describe_gateway_faults,
     frame_table,
     load_protocol,
 )
+from nsbc_rt.drivers.can.settings import CanSettings
 
-from nsbc_rt.config.driver import CanConfig
+from nsbc_rt.config import load_config
 from nsbc_rt.errors import DriverError
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
@@ -29,11 +40,14 @@ from nsbc_rt.hardware.driver import (
     STATUS_GATEWAY_FAULT,
     STATUS_SENSOR_DISAGREE,
     STATUS_STROKE_LIMIT,
-    open_driver,
+    Lifecycle,
 )
+from nsbc_rt.hardware.registry import open_driver
 
 DB = cantools.database.load_file(str(DEFAULT_DBC))
+REPO = Path(__file__).resolve().parents[1]
 _channels = itertools.count()
+DRIVE_ID, HEARTBEAT_ID = 0x100, 0x700
 
 
 def test_crc8_sae_j1850_check_value():
@@ -133,25 +147,46 @@ class Gateway:
             self.send("SENSOR_DISP", _reference_frame("SENSOR_DISP", {
                 "Disp": disp, "SampleCounter": k % 65536}))
 
+    def heartbeat(self, state: int = 0, alive: int = 1) -> None:
+        self.send("HEARTBEAT_GATEWAY", _reference_frame("HEARTBEAT_GATEWAY", {
+            "NodeState": state, "AliveCounter": alive}))
+
+    def fault(self, code: int = FAULT_WATCHDOG, counter: int = 1) -> None:
+        self.send("GATEWAY_FAULT", _reference_frame("GATEWAY_FAULT", {
+            "FaultCode": code, "Counter": counter}))
+
     def drives(self) -> list[dict]:
         out = []
-        while (msg := self.bus.recv(timeout=0.05)) is not None:
+        while (msg := self.bus.recv(timeout=0.01)) is not None:
             out.append(DB.decode_message(msg.arbitration_id, bytes(msg.data),
                                          decode_choices=False) |
                        {"id": msg.arbitration_id})
         return out
 
 
-@pytest.fixture()
-def rig():
+def _rig(heartbeat_s: float):
     channel = f"test-can-{next(_channels)}"
     gateway = Gateway(channel)
-    config = CanConfig(interface="virtual", channel=channel, bitrate=1_000_000,
-                       bridge_samples=2, heartbeat_s=0.005)
-    driver = open_driver("can", sample_rate_hz=1000.0, can=config)
+    settings = CanSettings(interface="virtual", channel=channel, bitrate=1_000_000,
+                           bridge_samples=2, heartbeat_s=heartbeat_s)
+    driver = CanDriver(1000.0, settings)
+    driver.configure()
     yield gateway, driver
     driver.close()
     gateway.bus.shutdown()
+
+
+@pytest.fixture()
+def rig():
+    """Gateway and configured driver; heartbeats every 5 ms (5 writes)."""
+    yield from _rig(0.005)
+
+
+@pytest.fixture()
+def slow_rig():
+    """As ``rig``, heartbeats every 100 ms: activate wants one within 300 ms (a VM stall
+    between the heartbeat and the arm does not make the test fail)."""
+    yield from _rig(0.1)
 
 
 def test_a_sample_is_the_mean_of_the_accelerometers_and_the_displacement(rig):
@@ -243,8 +278,8 @@ def test_a_restarted_gateway_is_resynchronised(rig):
 
 def test_extrapolating_bridge(rig):
     gateway, driver = rig
-    driver.config = CanConfig(interface="virtual", channel="x", bridge="extrapolate",
-                              bridge_samples=2)
+    driver.settings = CanSettings(interface="virtual", channel="x", bridge="extrapolate",
+                                  bridge_samples=2)
     gateway.sample(1, 1.0, 1.0, 0.010)
     driver.read()
     gateway.sample(2, 1.5, 1.5, 0.012)
@@ -276,7 +311,8 @@ def test_counter_wraps_and_heartbeats_go_out(rig):
     assert [f["SampleCounter"] for f in frames if f["id"] == 0x100] == [
         k % 65536 for k in range(65533, 65540)]
     beats = [f for f in frames if f["id"] == 0x700]
-    assert len(beats) == 1 and beats[0]["NodeState"] == 1  # every 5 writes, drive non-zero
+    # every 5 writes; idle although the drive is not zero: the state is the lifecycle's
+    assert len(beats) == 1 and beats[0]["NodeState"] == NODE_IDLE
     assert driver.statistics()["missing"] == 0
     assert driver.round_trips_us().size == 7
 
@@ -290,9 +326,172 @@ def test_a_closed_driver_refuses(rig):
 
 
 def test_a_bus_that_cannot_be_opened_names_interface_and_channel():
+    driver = CanDriver(1000.0, CanSettings(interface="no_such_iface", channel="can9"))
+    assert driver.bus is None                                 # nothing opened before configure
     with pytest.raises(DriverError, match="interface 'no_such_iface', channel 'can9'"):
-        open_driver("can", sample_rate_hz=1000.0,
-                    can=CanConfig(interface="no_such_iface", channel="can9"))
+        driver.configure()
+    assert driver.lifecycle is Lifecycle.UNCONFIGURED
+    driver.close()
+
+
+def test_open_driver_takes_the_configs_driver_can(tmp_path):
+    channel = f"test-can-{next(_channels)}"
+    text = (REPO / "configs" / "hil-can.toml").read_text()
+    text = text.replace('interface = "nsbc_ipc"', 'interface = "virtual"').replace(
+        'channel = "/tmp/nsbc-can0"', f'channel = "{channel}"')
+    path = tmp_path / "rig.toml"
+    path.write_text(text)
+    config = load_config(path)
+    gateway = Gateway(channel)
+    try:
+        with open_driver(config.driver.backend, config, latency_capacity=16) as driver:
+            assert isinstance(driver, CanDriver) and driver.lifecycle is Lifecycle.INACTIVE
+            assert driver.settings is config.driver.settings_of("can")
+            assert driver.settings.bridge_samples == 3 and driver._round_trip.size == 16
+            gateway.sample(7, 0.5, 0.5, 0.001)
+            assert driver.read()[MEAS_SAMPLE] == 7
+    finally:
+        gateway.bus.shutdown()
+
+
+# --------------------------------------------------------------------------- lifecycle
+def _heard(gateway: Gateway, driver: CanDriver, k: int = 1, state: int = 0) -> None:
+    """The gateway's heartbeat, then a sample; the driver reads both."""
+    gateway.heartbeat(state)
+    gateway.sample(k, 0.0, 0.0, 0.0)
+    assert driver.read()[MEAS_SAMPLE] == k
+
+
+def test_activate_is_refused_while_the_gateway_is_silent(slow_rig):
+    gateway, driver = slow_rig
+    gateway.sample(1, 0.0, 0.0, 0.0)          # sensor frames, but no heartbeat yet
+    driver.read()
+    with pytest.raises(DriverError, match="gateway is silent: no gateway heartbeat") as info:
+        driver.activate()
+    assert "interface 'virtual'" in str(info.value)
+    assert driver.lifecycle is Lifecycle.INACTIVE and driver.node_state == NODE_IDLE
+    _heard(gateway, driver, 2)
+    time.sleep(0.35)                          # > 3 heartbeat periods of 100 ms
+    with pytest.raises(DriverError, match=r"went silent: its last heartbeat is \d"):
+        driver.activate()
+    assert not driver.active
+    assert [f for f in gateway.drives() if f["id"] == HEARTBEAT_ID
+            and f["NodeState"] == NODE_ENABLED] == []
+
+
+@pytest.mark.parametrize("latched,fault,what", [
+    (True, None, "watchdog latched"),
+    (False, FAULT_WATCHDOG, "drive watchdog expired"),
+    (False, FAULT_WATCHDOG | FAULT_STROKE_LIMIT, "drive watchdog expired, stroke limit"),
+])
+def test_activate_is_refused_while_the_gateway_reports_a_fault(slow_rig, latched, fault, what):
+    gateway, driver = slow_rig
+    _heard(gateway, driver, 1, NODE_WATCHDOG if latched else 0)
+    if fault is not None:
+        gateway.fault(fault)
+        gateway.sample(2, 0.0, 0.0, 0.0)
+        driver.read()
+    with pytest.raises(DriverError, match=f"gateway reports a fault \\({what}\\)"):
+        driver.activate()
+    assert driver.lifecycle is Lifecycle.INACTIVE and driver.statistics()["activations"] == 0
+    _heard(gateway, driver, 2 if fault is None else 3)   # an OK heartbeat clears it
+    driver.activate()
+    assert driver.active
+
+
+def test_the_heartbeat_follows_the_lifecycle(slow_rig):
+    gateway, driver = slow_rig
+    _heard(gateway, driver, 1)
+    driver.write(0.0)
+    assert gateway.drives()[0]["id"] == DRIVE_ID
+    _heard(gateway, driver, 2)
+    driver.activate()                         # the enable heartbeat goes out at once
+    frames = gateway.drives()
+    assert [(f["id"], f["NodeState"]) for f in frames] == [(HEARTBEAT_ID, NODE_ENABLED)]
+    for k in range(3, 203):                   # and every heartbeat while ACTIVE (100 writes)
+        gateway.sample(k, 0.0, 0.0, 0.0)
+        driver.read()
+        driver.write(0.0)
+    beats = [f["NodeState"] for f in gateway.drives() if f["id"] == HEARTBEAT_ID]
+    assert beats == [NODE_ENABLED, NODE_ENABLED]
+    driver.deactivate()                       # a zero drive, then the idle heartbeat
+    frames = gateway.drives()
+    assert [f["id"] for f in frames] == [DRIVE_ID, HEARTBEAT_ID]
+    assert frames[0]["Drive"] == 0.0 and frames[0]["SampleCounter"] == 202
+    assert frames[1]["NodeState"] == NODE_IDLE
+    driver.deactivate()                       # idempotent: nothing more is sent
+    assert gateway.drives() == []
+    for k in range(203, 403):
+        gateway.sample(k, 0.0, 0.0, 0.0)
+        driver.read()
+        driver.write(0.001)
+    beats = [f["NodeState"] for f in gateway.drives() if f["id"] == HEARTBEAT_ID]
+    assert beats == [NODE_IDLE, NODE_IDLE]
+    stats = driver.statistics()
+    assert (stats["activations"], stats["deactivations"], stats["node_state"]) == (1, 1, 0)
+
+
+def test_close_while_active_leaves_the_table_commanded_to_zero(slow_rig):
+    gateway, driver = slow_rig
+    _heard(gateway, driver, 5)
+    driver.activate()
+    driver.write(0.004)
+    gateway.drives()
+    driver.close()
+    frames = gateway.drives()
+    assert [(f["id"], f.get("Drive"), f.get("NodeState")) for f in frames] == [
+        (DRIVE_ID, 0.0, None), (HEARTBEAT_ID, None, NODE_IDLE)]
+
+
+class _RefusingBus(can.BusABC):
+    """A bus that receives from ``inner`` and refuses to transmit once ``refuse`` is set."""
+
+    def __init__(self, inner: can.BusABC):
+        self.inner, self.refuse = inner, False
+        super().__init__(channel="refusing")
+
+    def send(self, msg, timeout=None):
+        if self.refuse:
+            raise can.CanOperationError("bus off")
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        return self.inner.recv(timeout), False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+
+
+def test_an_enable_that_cannot_be_sent_refuses_the_arm_and_deactivate_never_raises():
+    channel = f"test-can-{next(_channels)}"
+    gateway = Gateway(channel)
+    inner = can.Bus(interface="virtual", channel=channel)
+    bus = _RefusingBus(inner)
+    try:
+        with CanDriver(1000.0, CanSettings(interface="virtual", channel=channel,
+                                           heartbeat_s=0.1), bus=bus) as driver:
+            _heard(gateway, driver, 1)
+            bus.refuse = True
+            with pytest.raises(DriverError, match="cannot send the enable heartbeat"):
+                driver.activate()
+            assert driver.lifecycle is Lifecycle.INACTIVE and driver.node_state == NODE_IDLE
+            bus.refuse = False
+            driver.activate()
+            bus.refuse = True
+            driver.deactivate()               # two sends refused: counted, not raised
+            assert driver.lifecycle is Lifecycle.INACTIVE
+            assert driver.statistics()["tx_errors"] == 3 + 2
+        assert not inner._is_shutdown          # a bus passed in is not shut down
+    finally:
+        bus.shutdown()
+        inner.shutdown()
+        gateway.bus.shutdown()
+
+
+def test_gateway_fault_names():
+    assert describe_gateway_faults(0) == []
+    assert describe_gateway_faults(0b101) == ["drive watchdog expired", "amplifier off"]
+    assert describe_gateway_faults(0x100) == ["bit 8"]
 
 
 def test_the_frame_table_in_the_docs_is_the_dbcs():

@@ -6,8 +6,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from nsbc_rt.drivers.sim.settings import StoreySpring
 
-from nsbc_rt.config import StoreySpring, load_config
+from nsbc_rt.config import load_config
 from nsbc_rt.records import read_record
 from nsbc_rt.records.prepare import prepare_reference
 from nsbc_rt.records.synthetic import synthetic_record

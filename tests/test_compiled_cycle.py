@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 from helpers import run_hard_loop
 from nsbc_rt.drivers.sim.layout import NOISE_ROWS
+from nsbc_rt.drivers.sim.settings import FaultInjection
 
-from nsbc_rt.config import FaultInjection, load_config
+from nsbc_rt.config import load_config
 from nsbc_rt.hardware.registry import open_driver
 from nsbc_rt.rt import compiled_cycle as cc
 from nsbc_rt.rt import cycle
@@ -104,7 +105,7 @@ def test_compiled_advance_equals_write(tmp_path):
         for k, drive in enumerate(drives):
             np.testing.assert_array_equal(plain.read(), fast.read())
             plain.write(float(drive))
-            io.advance(io.buffer, io.record, io.sample() + k, float(drive))
+            cc.call_io(io, io.sample() + k, float(drive))
         io.commit(n, float(drives[-1]))
         np.testing.assert_array_equal(plain.read(), fast.read())
         assert fast.plant.sample_index == plain.plant.sample_index
@@ -113,7 +114,7 @@ def test_compiled_advance_equals_write(tmp_path):
         assert io.budget() == NOISE_ROWS
         for k in range(3):
             plain.write(0.002 * k)
-            io.advance(io.buffer, io.record, io.sample() + k, 0.002 * k)
+            cc.call_io(io, io.sample() + k, 0.002 * k)
         io.commit(3, 0.004)
         np.testing.assert_array_equal(plain.read(), fast.read())
         plain.write(0.0)  # and write goes on from there without refilling twice

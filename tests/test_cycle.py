@@ -70,7 +70,7 @@ def test_finish_sample_equals_its_reference_and_publishes_after_the_row():
     for finish in (cycle.finish_sample, cycle.finish_sample_reference):
         rows = np.zeros((capacity, N_FIELDS))
         header = np.zeros(16, dtype=np.int64)
-        words = np.zeros(cb.WORDS, dtype=np.int64)
+        words = cb.scratch_words()
         row = np.zeros(N_FIELDS)
         counts = []
         for k in range(12):  # wraps the ring twice
@@ -80,7 +80,7 @@ def test_finish_sample_equals_its_reference_and_publishes_after_the_row():
         results.append((rows.copy(), header.copy(), words.copy(), counts))
         assert counts == list(range(12))
         assert header[H_WRITE_COUNT] == 12
-        assert words[cb.C_HEARTBEAT] == 12 and words[cb.C_SAMPLE] == 12
+        assert words[0]["heartbeat"] == 12 and words[0]["sample"] == 12
         assert rows[11 % capacity, 0] == 11 and rows[11 % capacity, 1] == pytest.approx(0.011)
     for compiled, plain in zip(results[0][:3], results[1][:3], strict=True):
         np.testing.assert_array_equal(compiled, plain)

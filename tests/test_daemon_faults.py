@@ -1,6 +1,7 @@
 """Fault tests through the real daemon (real processes, Zenoh on loopback, the real CLI).
 
-Each fault of issue 3, point 3, is provoked on the simulated plant and judged
+Sensor faults (stuck, NaN, timeout, out of range), a diverging run and a drive
+beyond the stroke are provoked on the simulated plant; each is judged
 from the run's MCAP log alone (``read_run``): a ``fault`` event that names the
 flag, the sample and the values; a ramp-down without a step that ends at exactly
 0; a drive that never leaves its limits; the state FAULT, which ``nsbc-rt clear``
@@ -441,7 +442,7 @@ def test_killing_logger_and_telemetry_mid_run_leaves_the_loop_alone(tmp_path):
     n_reference = logged["run_end"]["reference_samples"]
     assert logged["run_end"]["completed"]
     assert np.count_nonzero(logged["state"] == State.RUNNING) == n_reference
-    # no overruns caused.  This VM is shared and stalls (NOTES.md section 3): the
+    # no overruns caused.  This VM is shared and stalls (docs/MACHINE.md): the
     # background rate of overruns varies several-fold from run to run, so each kill's
     # 2 s window is compared with the worst 2 s window of the same runs away from
     # the kills.  A stalled loop would show as a burst: it runs the late cycles

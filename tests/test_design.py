@@ -72,7 +72,7 @@ def test_discrete_filters_match_analog_in_band(lm1, fs):
     # Tustin maps f to (fs/pi) tan(pi f / fs): relative error ~ (pi f/fs)^2 / 3
     tol = 2 * (math.pi * 20.0 / fs) ** 2 + 1e-9
     np.testing.assert_allclose(k_sigma, analog, rtol=max(tol, 3e-3))
-    # K_sigma's discrete poles sit inside the unit circle (NOTES: ~0.9997 at 1 kHz)
+    # K_sigma's discrete poles sit inside the unit circle (radius 0.99970 at 1 kHz)
     assert design.notes["sigma_max_pole_radius"] < 1.0
     _, _, _, remainder = split_inverse(lm1)
     _, ff = scipy.signal.sosfreqz(design.feedforward_sos, worN=w)
@@ -84,8 +84,9 @@ def test_sigma_feedback_bounded_on_accelerometer_bias(lm1):
     """A constant sigma (sensor bias) gives a bounded, settling drive: nothing integrates.
 
     With the s^2 cancelled, K_sigma(0) = -k_F den(0) / (prod(-p_F) num(0)) is
-    finite, so the drive settles to K_sigma(0) * bias (a separate 1/G0a block
-    would grow without bound instead, NOTES.md section 1)."""
+    finite, so the drive settles to K_sigma(0) * bias (a separate 1/G0a block, with
+    its double pole at s = 0, would grow without bound instead; README.md, "Numerical
+    choices")."""
     design = design_controller(lm1, 1000.0, "nsbc")
     bias = 0.01
     out = scipy.signal.sosfilt(design.sigma_sos, np.full(200_000, bias))  # 200 s

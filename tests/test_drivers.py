@@ -1,4 +1,4 @@
-"""Driver ABC, backend registry and the sim backend's driver behaviour."""
+"""Driver ABC and its lifecycle, backend registry and the sim backend's driver behaviour."""
 
 from __future__ import annotations
 
@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from nsbc_rt.drivers.sim.backend import SimPlantDriver
+from nsbc_rt.drivers.sim.settings import FrictionConfig, PlantConfig, StoreySpring
 
-from drivers import base
-from nsbc_rt.config import FrictionConfig, PlantConfig, Storey, StoreySpring, SystemParams
+from nsbc_rt.config import Storey, SystemParams, load_config
 from nsbc_rt.errors import DriverError
+from nsbc_rt.hardware import registry
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
     MEAS_STATUS,
@@ -23,10 +24,9 @@ from nsbc_rt.hardware.driver import (
     MEASUREMENT_SIZE,
     STATUS_STROKE_LIMIT,
     Driver,
-    available_backends,
-    open_driver,
-    register_backend,
+    Lifecycle,
 )
+from nsbc_rt.hardware.registry import available_backends, open_driver, register_backend
 
 PAPER = SystemParams(
     table_mass_kg=315.0, table_damping_Ns_per_m=4780.0, table_stiffness_N_per_m=71060.0,
@@ -36,15 +36,28 @@ PLANT = PlantConfig(springs=(StoreySpring("trilinear", (0.03, 0.15), (0.5, 0.05)
 QUIET = dataclasses.replace(PLANT, accel_noise_rms_mps2=0.0, disp_noise_rms_m=0.0)
 SIM_KWARGS = {"system": PAPER, "plant": PLANT, "sample_rate_hz": 1000.0}
 REPO = Path(__file__).resolve().parents[1]
+#: a loaded config, for the registry's open_driver(name, config)
+CONFIG = load_config(REPO / "configs" / "paper-sim.toml")
+
+
+def opened(driver: Driver) -> Driver:
+    """``driver``, configured (read/write work from here)."""
+    driver.configure()
+    return driver
 
 
 class CountingDriver(Driver):
-    """A minimal backend: counts its close hook."""
+    """A minimal backend: records its lifecycle hooks; ``fail`` makes activate refuse."""
 
-    def __init__(self, sample_rate_hz: float = 1000.0) -> None:
+    def __init__(self, sample_rate_hz: float = 1000.0, fail: BaseException | None = None):
         super().__init__(sample_rate_hz)
         self.measurement = np.zeros(MEASUREMENT_SIZE)
-        self.close_calls = 0
+        self.calls: list[str] = []
+        self.fail = fail
+
+    @classmethod
+    def from_config(cls, config, **overrides) -> CountingDriver:
+        return cls(config.sample_rate_hz, **overrides)
 
     def read(self) -> np.ndarray:
         return self.measurement
@@ -52,8 +65,23 @@ class CountingDriver(Driver):
     def write(self, drive_m: float) -> None:
         self.measurement[MEAS_TABLE_DISP] = drive_m
 
-    def _close(self) -> None:
-        self.close_calls += 1
+    def _on_configure(self) -> None:
+        self.calls.append("configure")
+
+    def _on_activate(self) -> None:
+        self.calls.append("activate")
+        if self.fail is not None:
+            raise self.fail
+
+    def _on_deactivate(self) -> None:
+        self.calls.append("deactivate")
+
+    def _on_close(self) -> None:
+        self.calls.append("close")
+
+    @property
+    def close_calls(self) -> int:
+        return self.calls.count("close")
 
 
 @pytest.fixture
@@ -63,12 +91,14 @@ def no_entry_points(monkeypatch):
 
 @pytest.fixture
 def clean_registry(monkeypatch):
-    monkeypatch.setattr(base, "_registered", {})
+    monkeypatch.setattr(registry, "_registered", {})
+    monkeypatch.setattr(registry, "_registered_settings", {})
 
 
 def fake_entry_points(*entries: tuple[str, str]):
-    eps = [metadata.EntryPoint(name, value, base.ENTRY_POINT_GROUP) for name, value in entries]
-    return lambda **kw: eps if kw.get("group") == base.ENTRY_POINT_GROUP else []
+    group = registry.ENTRY_POINT_GROUP
+    eps = [metadata.EntryPoint(name, value, group) for name, value in entries]
+    return lambda **kw: eps if kw.get("group") == group else []
 
 
 # --------------------------------------------------------------------------- the ABC
@@ -90,11 +120,11 @@ def test_context_manager_and_idempotent_close():
     driver.close()
     driver.close()
     assert driver.close_calls == 1
-    with pytest.raises(DriverError, match="closed"):
+    with pytest.raises(DriverError, match="finalized"):
         driver.read()
-    with pytest.raises(DriverError, match="closed"):
+    with pytest.raises(DriverError, match="finalized"):
         driver.write(0.0)
-    assert "closed" in repr(driver)
+    assert "finalized" in repr(driver)
 
 
 def test_exit_closes_on_error_without_swallowing_it():
@@ -103,9 +133,13 @@ def test_exit_closes_on_error_without_swallowing_it():
     assert driver.closed
 
 
-def test_sim_driver_after_close_raises():
+def test_sim_driver_before_configure_and_after_close_raises():
     driver = SimPlantDriver(**SIM_KWARGS)
     assert not driver.hardware_paced
+    with pytest.raises(DriverError, match="unconfigured"):
+        driver.read()
+    with pytest.raises(DriverError, match="unconfigured"):
+        driver.write(0.0)
     with driver:
         driver.read()
         driver.write(0.0)
@@ -119,9 +153,10 @@ def test_sim_driver_after_close_raises():
 # --------------------------------------------------------------------------- registry
 def test_sim_is_found_without_entry_points(no_entry_points, clean_registry):
     assert available_backends() == ["can", "sim"]
-    with open_driver("sim", **SIM_KWARGS) as driver:
+    with open_driver("sim", CONFIG) as driver:
         assert isinstance(driver, SimPlantDriver)
-        assert driver.sample_rate_hz == 1000.0
+        assert driver.sample_rate_hz == 1000.0 and driver.lifecycle is Lifecycle.INACTIVE
+        driver.write(driver.read()[MEAS_TABLE_DISP] * 0.0)   # configured: usable at once
 
 
 def test_entry_points_are_listed_and_loaded_lazily(monkeypatch, clean_registry):
@@ -131,10 +166,10 @@ def test_entry_points_are_listed_and_loaded_lazily(monkeypatch, clean_registry):
         ("broken", "no_such_module_nsbc:Driver"),
     ))
     assert available_backends() == ["broken", "can", "sim", "sim2"]    # nothing imported for this
-    with open_driver("sim2", **SIM_KWARGS) as driver:
+    with open_driver("sim2", CONFIG) as driver:
         assert isinstance(driver, SimPlantDriver)
     with pytest.raises(DriverError, match="broken") as info:
-        open_driver("broken")
+        open_driver("broken", CONFIG)
     assert isinstance(info.value.__cause__, ImportError)
 
 
@@ -142,31 +177,37 @@ def test_installed_entry_point_matches_the_builtin():
     # pyproject.toml declares the same target as the builtin fallback map
     text = (REPO / "pyproject.toml").read_text()
     assert 'sim = "nsbc_rt.drivers.sim.backend:SimPlantDriver"' in text
-    assert base.BUILTIN_BACKENDS["sim"] == "nsbc_rt.drivers.sim.backend:SimPlantDriver"
+    assert registry.BUILTIN_BACKENDS["sim"] == "nsbc_rt.drivers.sim.backend:SimPlantDriver"
     assert "sim" in available_backends()     # whether or not the package is installed
     assert 'can = "nsbc_rt.drivers.can.backend:CanDriver"' in text
-    assert base.BUILTIN_BACKENDS["can"] == "nsbc_rt.drivers.can.backend:CanDriver"
+    assert registry.BUILTIN_BACKENDS["can"] == "nsbc_rt.drivers.can.backend:CanDriver"
+    for name in ("sim", "can"):   # and the settings parsers, light modules
+        target = registry.BUILTIN_SETTINGS[name]
+        assert f'{name} = "{target}"' in text
+        assert target == f"nsbc_rt.drivers.{name}.settings:parse_settings"
 
 
 def test_unknown_backend_lists_the_known_ones(no_entry_points, clean_registry):
     register_backend("counting", CountingDriver)
     with pytest.raises(DriverError, match=r"unknown driver backend 'nope'.*counting, sim"):
-        open_driver("nope")
+        open_driver("nope", CONFIG)
 
 
 def test_register_backend_class_and_string(no_entry_points, clean_registry):
     register_backend("counting", CountingDriver)
-    driver = open_driver("counting", sample_rate_hz=500.0)
-    assert isinstance(driver, CountingDriver) and driver.sample_rate_hz == 500.0
+    with open_driver("counting", CONFIG) as driver:
+        assert isinstance(driver, CountingDriver) and driver.sample_rate_hz == 1000.0
+        assert driver.calls == ["configure"]                  # open_driver configures
     register_backend("sim-alias", "nsbc_rt.drivers.sim.backend:SimPlantDriver")
-    assert isinstance(open_driver("sim-alias", **SIM_KWARGS), SimPlantDriver)
+    with open_driver("sim-alias", CONFIG, record_samples=5) as sim:
+        assert isinstance(sim, SimPlantDriver) and sim.record_capacity == 5
     register_backend("missing", "nsbc_rt.drivers.sim.backend:NoSuchClass")
     with pytest.raises(DriverError, match="missing") as info:
-        open_driver("missing")
+        open_driver("missing", CONFIG)
     assert isinstance(info.value.__cause__, AttributeError)
     register_backend("not-a-driver", "numpy:ndarray")
     with pytest.raises(DriverError, match="not a Driver subclass"):
-        open_driver("not-a-driver")
+        open_driver("not-a-driver", CONFIG)
     for bad in (42, "no-colon", dict):
         with pytest.raises(DriverError):
             register_backend("bad", bad)  # type: ignore[arg-type]
@@ -174,9 +215,120 @@ def test_register_backend_class_and_string(no_entry_points, clean_registry):
         register_backend("", CountingDriver)
 
 
+def test_open_driver_closes_a_driver_whose_configure_fails(no_entry_points, clean_registry):
+    made = []
+
+    class Failing(CountingDriver):
+        def _on_configure(self) -> None:
+            made.append(self)
+            raise DriverError("no such device")
+
+    register_backend("failing", Failing)
+    with pytest.raises(DriverError, match="no such device"):
+        open_driver("failing", CONFIG)
+    assert made[0].closed and made[0].close_calls == 0      # nothing acquired, nothing closed
+
+
+# --------------------------------------------------------------------------- lifecycle
+def test_lifecycle_order_is_enforced():
+    driver = CountingDriver()
+    assert driver.lifecycle is Lifecycle.UNCONFIGURED and not driver.active
+    with pytest.raises(DriverError, match="unconfigured"):
+        driver.activate()                                     # before configure
+    with pytest.raises(DriverError, match="unconfigured"):
+        driver.read()
+    driver.deactivate()                                       # nothing to deactivate
+    driver.configure()
+    driver.configure()                                        # idempotent
+    assert driver.lifecycle is Lifecycle.INACTIVE and driver.calls == ["configure"]
+    driver.write(0.25)
+    assert driver.read()[MEAS_TABLE_DISP] == 0.25             # the class's own methods now
+    driver.activate()
+    assert driver.active and driver.lifecycle is Lifecycle.ACTIVE
+    with pytest.raises(DriverError, match="active"):
+        driver.activate()                                     # twice
+    driver.deactivate()
+    driver.deactivate()                                       # idempotent: one hook call
+    assert driver.lifecycle is Lifecycle.INACTIVE
+    driver.activate()
+    driver.close()                                            # deactivates first
+    assert driver.calls == ["configure", "activate", "deactivate", "activate", "deactivate",
+                            "close"]
+    assert driver.lifecycle is Lifecycle.FINALIZED
+    for transition in (driver.configure, driver.activate):
+        with pytest.raises(DriverError, match="closed|finalized"):
+            transition()
+    driver.deactivate()
+    driver.close()
+    assert driver.close_calls == 1
+
+
+def test_closing_an_unconfigured_driver_releases_nothing():
+    driver = CountingDriver()
+    driver.close()
+    assert driver.closed and driver.calls == []
+
+
+def test_a_refused_activation_leaves_the_driver_inactive_with_the_reason():
+    driver = opened(CountingDriver(fail=DriverError("interlock open: door 2")))
+    with pytest.raises(DriverError, match="interlock open: door 2"):
+        driver.activate()
+    assert driver.lifecycle is Lifecycle.INACTIVE and not driver.active
+    assert driver.calls == ["configure", "activate", "deactivate"]  # left commanded to zero
+    driver.write(0.0)                                        # still usable
+    driver.fail = None
+    driver.activate()
+    assert driver.active
+    driver.close()
+
+
+def test_a_backend_failure_in_activate_is_a_driver_error_with_its_cause():
+    driver = opened(CountingDriver(fail=OSError("amplifier does not answer")))
+    with pytest.raises(DriverError, match="activation failed: amplifier does not answer") as info:
+        driver.activate()
+    assert isinstance(info.value.__cause__, OSError)
+    assert driver.lifecycle is Lifecycle.INACTIVE
+    driver.close()
+
+
+def test_deactivate_never_raises():
+    class Flaky(CountingDriver):
+        def _on_deactivate(self) -> None:
+            super()._on_deactivate()
+            raise OSError("bus off")
+
+    driver = opened(Flaky())
+    driver.activate()
+    driver.deactivate()                                       # swallowed by contract
+    assert driver.lifecycle is Lifecycle.INACTIVE
+    driver.activate()
+    driver.close()
+    assert driver.calls[-2:] == ["deactivate", "close"] and driver.closed
+
+
+def test_sim_lifecycle_counts_and_changes_no_number():
+    plain, armed = (opened(SimPlantDriver(**SIM_KWARGS, record_samples=400)) for _ in range(2))
+    assert armed.statistics() == {"activations": 0, "deactivations": 0}
+    drive = 0.02 * np.sin(2 * np.pi * 2.0 * np.arange(400) / 1000.0)
+    for k, u in enumerate(drive):
+        if k == 100:
+            armed.activate()
+        if k == 300:
+            armed.deactivate()
+        for driver in (plain, armed):
+            driver.read()
+            driver.write(float(u))
+    armed.activate()
+    armed.close()
+    assert armed.statistics() == {"activations": 2, "deactivations": 2}
+    a, b = plain.recording(), armed.recording()
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
 # --------------------------------------------------------------------------- sim cycle
 def test_cycle_semantics_and_measurement_layout():
-    driver = SimPlantDriver(system=PAPER, plant=QUIET, sample_rate_hz=1000.0)
+    driver = opened(SimPlantDriver(system=PAPER, plant=QUIET, sample_rate_hz=1000.0))
     first = driver.read()
     assert first.dtype == np.float64 and first.shape == (MEASUREMENT_SIZE,)
     np.testing.assert_array_equal(first, 0.0)          # k = 0, at rest, no noise
@@ -192,14 +344,14 @@ def test_cycle_semantics_and_measurement_layout():
 
 
 def test_first_sample_carries_noise():
-    driver = SimPlantDriver(**SIM_KWARGS)
+    driver = opened(SimPlantDriver(**SIM_KWARGS))
     measurement = driver.read()
     assert measurement[MEAS_TABLE_ACCEL] != 0.0 and measurement[MEAS_TABLE_DISP] != 0.0
     assert abs(measurement[MEAS_TABLE_ACCEL]) < 0.2
 
 
 def test_delay_shows_in_the_measurement():
-    driver = SimPlantDriver(system=PAPER, plant=QUIET, sample_rate_hz=1000.0)
+    driver = opened(SimPlantDriver(system=PAPER, plant=QUIET, sample_rate_hz=1000.0))
     accel = []
     for _ in range(8):
         accel.append(driver.read()[MEAS_TABLE_ACCEL])
@@ -210,7 +362,7 @@ def test_delay_shows_in_the_measurement():
 
 
 def test_recording_keys_shapes_and_capacity():
-    driver = SimPlantDriver(**SIM_KWARGS, record_samples=50)
+    driver = opened(SimPlantDriver(**SIM_KWARGS, record_samples=50))
     for k in range(80):
         driver.read()
         driver.write(1e-3 * k)
@@ -231,9 +383,7 @@ def test_recording_keys_shapes_and_capacity():
 
 
 def test_from_config_with_the_paper_config():
-    from nsbc_rt.config import load_config
-
-    cfg = load_config(REPO / "configs" / "paper-sim.toml")
+    cfg = CONFIG
     with SimPlantDriver.from_config(cfg, record_samples=10) as driver:
         assert driver.sample_rate_hz == cfg.sample_rate_hz
         assert driver.n_storeys == 1
@@ -245,8 +395,8 @@ def test_from_config_with_the_paper_config():
 def test_stroke_end_stop():
     stroke = 0.005
     plant = dataclasses.replace(QUIET, stroke_m=stroke)
-    driver = SimPlantDriver(system=PAPER, plant=plant, sample_rate_hz=1000.0,
-                            record_samples=3000)
+    driver = opened(SimPlantDriver(system=PAPER, plant=plant, sample_rate_hz=1000.0,
+                                   record_samples=3000))
     flags = []
     t = np.arange(3000) / 1000.0
     for u in 0.02 * np.sin(2 * np.pi * 1.0 * t):
@@ -268,8 +418,8 @@ def test_stroke_end_stop():
 
 def test_locked_interface_does_not_slip():
     plant = dataclasses.replace(QUIET, friction=FrictionConfig(enabled=False))
-    driver = SimPlantDriver(system=PAPER, plant=plant, sample_rate_hz=1000.0,
-                            record_samples=2000)
+    driver = opened(SimPlantDriver(system=PAPER, plant=plant, sample_rate_hz=1000.0,
+                                   record_samples=2000))
     for u in 0.05 * np.sin(2 * np.pi * 2.0 * np.arange(2000) / 1000.0):
         driver.read()
         driver.write(u)
@@ -282,7 +432,7 @@ def test_locked_interface_does_not_slip():
 # --------------------------------------------------------------------------- allocation
 @pytest.mark.parametrize("record_samples", [0, 3000])
 def test_steady_state_read_write_does_not_allocate(record_samples):
-    driver = SimPlantDriver(**SIM_KWARGS, record_samples=record_samples)
+    driver = opened(SimPlantDriver(**SIM_KWARGS, record_samples=record_samples))
     drive = 0.03 * np.sin(2 * np.pi * 2.0 * np.arange(2500) / 1000.0)
     drive_values = drive.tolist()       # Python floats, as a controller would pass them
     read, write = driver.read, driver.write

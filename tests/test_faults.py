@@ -20,15 +20,9 @@ import pytest
 from helpers import run_hard_loop
 from nsbc_rt.drivers.sim.backend import SimPlantDriver
 from nsbc_rt.drivers.sim.faults import FaultInjector
+from nsbc_rt.drivers.sim.settings import FaultInjection, PlantConfig, StoreySpring
 
-from nsbc_rt.config import (
-    FaultInjection,
-    PlantConfig,
-    Storey,
-    StoreySpring,
-    SystemParams,
-    load_config,
-)
+from nsbc_rt.config import Storey, SystemParams, load_config
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
@@ -54,8 +48,10 @@ DRIVES = 0.02 * np.sin(2 * np.pi * 2.0 * np.arange(N) / FS)
 
 def _driver(kernel: str = "numba", **faults) -> SimPlantDriver:
     plant = dataclasses.replace(PLANT, faults=FaultInjection(**faults))
-    return SimPlantDriver(system=PAPER, plant=plant, sample_rate_hz=FS, record_samples=N,
-                          kernel=kernel)
+    driver = SimPlantDriver(system=PAPER, plant=plant, sample_rate_hz=FS, record_samples=N,
+                            kernel=kernel)
+    driver.configure()
+    return driver
 
 
 def _play(driver: Driver, drives: np.ndarray = DRIVES, start_run_at: int | None = None
@@ -78,6 +74,7 @@ def _twin_pair(**faults) -> tuple[np.ndarray, np.ndarray, SimPlantDriver, SimPla
 # --------------------------------------------------------------------------- configuration
 def test_no_faults_by_default_and_nothing_added_per_sample():
     driver = SimPlantDriver(system=PAPER, plant=PLANT, sample_rate_hz=FS)
+    driver.configure()
     assert not PLANT.faults.enabled and driver.faults is None
     assert driver.read() is driver.plant.measurement   # the plant's own array, no copy
     paper = load_config(PAPER_CONFIG)

@@ -247,7 +247,7 @@ def test_hil_one_percent_dropped_sensor_frames(rig, kobe):
 def test_hil_silent_bus_ramps_down_within_the_configured_samples(rig, kobe):
     path, _ = kobe
     config = rig.config
-    limit = config.driver.can.bridge_samples + config.safety.sensor_timeout_samples
+    limit = config.driver.settings_of("can").bridge_samples + config.safety.sensor_timeout_samples
     rig.stop_plant()
     rig.start_plant("--silent-at", "4", "--silent-for", "30")
     try:
@@ -272,7 +272,7 @@ def test_hil_silent_bus_ramps_down_within_the_configured_samples(rig, kobe):
     # found no reading (this VM's stalls), so the row index can only be later
     assert 3995 <= silent_from <= 4300 and silent_from < trip
     assert trip - silent_from <= limit + 1
-    assert run["run_end"]["driver"]["bridged"] >= config.driver.can.bridge_samples
+    assert run["run_end"]["driver"]["bridged"] >= config.driver.settings_of("can").bridge_samples
     assert gateway["silent_ticks"] > 0
     # ramped down: the drive ends at zero, the run ended
     assert run["complete"] and run["drive"][-1] == 0.0
@@ -282,7 +282,7 @@ def test_hil_daemon_killed_the_gateway_watchdog_takes_the_table_to_zero(rig, kob
     import can
 
     path, _ = kobe
-    can_config = rig.config.driver.can
+    can_config = rig.config.driver.settings_of("can")
     if json.loads(rig.cli("status", "--json").stdout)["state"] == "FAULT":
         rig.cli("clear")
     with can.Bus(interface=rig.interface, channel=rig.channel) as listener:

@@ -28,8 +28,9 @@ EQ28_DEN = np.array([1.0, 9.665, 431.5, 1980.0, 2.829e4])
 
 def test_paper_parameters_reproduce_eq28():
     num, den = stick_state_g0d(PAPER)
-    # The paper rounded c0 = 4.775 kNs/m to 4.78 (NOTES.md): s^3 and s^1
-    # coefficients differ by ~1e-3 relative, the others agree to eq 28's digits.
+    # eq 28's coefficients follow from c0 = 4.775 kNs/m (to 1e-4), which the paper prints
+    # rounded as 4.78: with 4.78 the s^3 and s^1 coefficients differ by ~1e-3 relative,
+    # the others agree to eq 28's digits.
     np.testing.assert_allclose(num, EQ28_NUM, rtol=2e-4)
     np.testing.assert_allclose(den, EQ28_DEN, rtol=1.5e-3)
     np.testing.assert_allclose(den[[0, 2, 4]], EQ28_DEN[[0, 2, 4]], rtol=2e-4)

@@ -10,9 +10,10 @@ import pytest
 from nsbc_rt.drivers.sim import plant as plant_module
 from nsbc_rt.drivers.sim.backend import SimPlantDriver
 from nsbc_rt.drivers.sim.plant import Plant, split_delay
+from nsbc_rt.drivers.sim.settings import FrictionConfig, PlantConfig, StoreySpring
 from scipy import signal
 
-from nsbc_rt.config import FrictionConfig, PlantConfig, Storey, StoreySpring, SystemParams
+from nsbc_rt.config import Storey, SystemParams
 from nsbc_rt.errors import ConfigError
 
 # Paper Section 3.1.1 (Tables 1-3)
@@ -305,6 +306,7 @@ def test_noise_is_seeded_and_reset_reproduces_the_run():
     plant = dataclasses.replace(QUIET, accel_noise_rms_mps2=0.02, disp_noise_rms_m=1e-5, seed=3)
     driver = SimPlantDriver(system=PAPER, plant=plant, sample_rate_hz=1000.0,
                             record_samples=3000)
+    driver.configure()
     drive = ramped_sine(3000, 1000.0, 0.03, 2.0)
     runs = []
     for _ in range(2):
@@ -322,6 +324,7 @@ def test_noise_is_seeded_and_reset_reproduces_the_run():
     assert abs(np.corrcoef(accel_noise, disp_noise)[0, 1]) < 0.1
     other = SimPlantDriver(system=PAPER, plant=dataclasses.replace(plant, seed=4),
                            sample_rate_hz=1000.0)
+    other.configure()
     assert other.read()[0] != runs[0]["table_accel"][0]
 
 

@@ -8,7 +8,7 @@ import matplotlib
 import numpy as np
 import pytest
 
-from nsbc_rt.config import load_config
+from nsbc_rt.config import MetricsConfig, load_config
 from nsbc_rt.control.models import LinearModel
 from nsbc_rt.control.stability import analyse, analyse_config, bare_table_plant
 from nsbc_rt.plots import plot_run, plot_stability, run_stem
@@ -16,6 +16,7 @@ from nsbc_rt.simulate import RunResult
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper-sim.toml"
+BAND_HZ = MetricsConfig().band_hz
 
 
 def _is_png(path: Path) -> bool:
@@ -55,7 +56,7 @@ def test_backend_is_agg():
 
 
 def test_plot_run_writes_named_png(tmp_path):
-    paths = plot_run(_synthetic_run(), tmp_path / "figs")
+    paths = plot_run(_synthetic_run(), tmp_path / "figs", band_hz=BAND_HZ)
     assert [p.name for p in paths] == ["nsbc_LM1_0.80.png"]
     assert all(_is_png(p) for p in paths)
 
@@ -66,7 +67,7 @@ def test_plot_run_any_number_of_storeys(tmp_path, storeys):
                             scale=0.2)
     if storeys == 0:
         del result.plant["storey_drift"], result.plant["storey_shear"]
-    paths = plot_run(result, tmp_path, stem="custom")
+    paths = plot_run(result, tmp_path, stem="custom", band_hz=BAND_HZ)
     assert [p.name for p in paths] == ["custom.png"]
     assert _is_png(paths[0])
 

@@ -1,4 +1,4 @@
-"""Pre-flight at arm and the divergence trip, through the real daemon (issue 6, item 4).
+"""Pre-flight at arm and the divergence trip, through the real daemon.
 
 The daemon runs the paper's plant with the table effects of
 ``configs/paper-experiment.toml`` (``[plant.table]``, friction 0.2):

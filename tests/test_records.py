@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import integrate
 
-from nsbc_rt.config import GRAVITY_MPS2, ReferenceConfig
+from nsbc_rt.config import GRAVITY_MPS2, MetricsConfig, ReferenceConfig
 from nsbc_rt.errors import NsbcError, RecordError
 from nsbc_rt.metrics import band_mask, fourier_amplitude, fourier_similarity, time_similarity
 from nsbc_rt.records import (
@@ -36,6 +36,7 @@ from nsbc_rt.records.peer import parse_at2
 from nsbc_rt.records.prepare import integrate_to_rest
 
 KOBE = "kobe1995_jma_ns.AT2"
+SF_BAND_HZ = MetricsConfig().band_hz  # the S_f band of the runs [Hz]
 
 # From shared/records/README.md, "Summary" table: npts, dt [s], |PGA| [g] (4 digits),
 # |PGA| [m/s^2] (3 digits), time of the peak [s], sign of the peak sample.
@@ -320,13 +321,14 @@ def test_resampling_100hz_to_1khz_preserves_band() -> None:
     freqs, amp_slow = fourier_amplitude(slow.accel_mps2, 100.0)
     freqs_fast, amp_fast = fourier_amplitude(fast.accel_mps2, 1000.0)
     np.testing.assert_allclose(freqs_fast[: freqs.size], freqs, rtol=1e-12)
-    band = band_mask(freqs, (0.1, 20.0))
+    band = band_mask(freqs, SF_BAND_HZ)
     a_r, a_y = amp_slow[band], amp_fast[: freqs.size][band]
     similarity = 100.0 / (1.0 + np.sum((a_r - a_y) ** 2) / np.sum(a_r**2))
     assert similarity > 99.999
     # and back to 100 Hz: sample k of 1 kHz is at the time of sample k/10 at 100 Hz
     assert time_similarity(slow.accel_mps2, fast.accel_mps2[::10]) > 99.999
-    assert fourier_similarity(slow.accel_mps2, fast.accel_mps2[::10], 100.0) > 99.999
+    assert fourier_similarity(slow.accel_mps2, fast.accel_mps2[::10], 100.0,
+                              SF_BAND_HZ) > 99.999
     # anti-imaging: nothing above the 100 Hz record's Nyquist (50 Hz) survives
     assert np.sum(amp_fast[freqs_fast > 55.0] ** 2) < 1e-6 * np.sum(amp_fast**2)
 
@@ -357,9 +359,9 @@ def test_kobe_first_30s_at_1khz(record_path) -> None:
     assert np.max(np.abs(ref.correction_mps2)) < 0.01
     freqs, amp_corr = fourier_amplitude(ref.correction_mps2, 1000.0)
     _, amp_rec = fourier_amplitude(uncorrected, 1000.0)
-    band_energy = np.sum(amp_rec[band_mask(freqs, (0.1, 20.0))] ** 2)
+    band_energy = np.sum(amp_rec[band_mask(freqs, SF_BAND_HZ)] ** 2)
     assert np.sum(amp_corr[freqs >= 0.1] ** 2) < 1e-6 * band_energy
-    assert fourier_similarity(uncorrected, ref.accel_mps2, 1000.0) > 99.9999
+    assert fourier_similarity(uncorrected, ref.accel_mps2, 1000.0, SF_BAND_HZ) > 99.9999
 
 
 def test_scale_factor_applied() -> None:

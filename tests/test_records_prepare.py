@@ -18,7 +18,7 @@ import pytest
 from helpers import cli
 from scipy import signal
 
-from nsbc_rt.config import GRAVITY_MPS2, ReferenceConfig, load_config
+from nsbc_rt.config import GRAVITY_MPS2, MetricsConfig, ReferenceConfig, load_config
 from nsbc_rt.errors import ConfigError, RecordError
 from nsbc_rt.metrics import fourier_similarity
 from nsbc_rt.records import Record, prepare_reference, read_channels, read_record
@@ -50,8 +50,8 @@ def config():
 
 
 def test_resampling_100hz_to_1khz_and_back_keeps_the_spectrum(record_path) -> None:
-    # issue 5: S_f (eq 25, 0.1-20 Hz) of 100 Hz -> 1 kHz -> 100 Hz against the original
-    # must exceed 99.9 %; the K-NET and JMA records are sampled at 100 Hz
+    # S_f (eq 25, in the [metrics] band) of 100 Hz -> 1 kHz -> 100 Hz against the original
+    # exceeds 99.9 %; the K-NET and JMA records are sampled at 100 Hz
     raw = ReferenceConfig(window_s=(0.0, None), taper_s=0.0, pad_before_s=0.0, pad_after_s=0.0)
     for name in ("tohoku2011_knet_myg004.NS", "noto2024_jma_suzu_47274.csv"):
         record = read_record(record_path(name))
@@ -60,13 +60,14 @@ def test_resampling_100hz_to_1khz_and_back_keeps_the_spectrum(record_path) -> No
         back = prepare_reference(Record(up.accel_mps2, 0.001), 100.0, config=raw)
         original = prepare_reference(record, 100.0, config=raw)  # same mean/rest steps
         assert back.n_samples == original.n_samples
-        s_f = fourier_similarity(original.accel_mps2, back.accel_mps2, 100.0, (0.1, 20.0))
+        s_f = fourier_similarity(original.accel_mps2, back.accel_mps2, 100.0,
+                                 MetricsConfig().band_hz)
         assert s_f > 99.9, (name, s_f)
 
 
 @pytest.mark.parametrize("name", SHARED)
 def test_every_shared_record_comes_home(record_path, config, name) -> None:
-    # issue 5: the derived displacement ends within 1 mm of zero with default settings
+    # the derived displacement ends within 1 mm of zero with default settings
     for record in read_channels(record_path(name), units="g" if name.endswith(".dat")
                                 else None):
         for ref_config in (ReferenceConfig(), config.reference):
@@ -249,7 +250,7 @@ def test_open_loop_drive_is_checked_against_the_drive_limits_only(config) -> Non
 @pytest.mark.slow
 def test_nsbc_on_a_sliding_jma_record(record_path) -> None:
     # docs/REPRODUCTION.md, "Other records": Noto Suzu NS (JMA CSV) at 100 %, window
-    # 30-70 s, 0.1 Hz high-pass; issue 5: NSBC S_f >= 97 %, IBC clearly worse when it slides
+    # 30-70 s, 0.1 Hz high-pass: NSBC S_f >= 97 %, IBC clearly worse when it slides
     proc = subprocess.run(
         [*cli(), "simulate", "--config", str(PAPER), "--record",
          str(record_path("noto2024_jma_suzu_47274.csv")), "--channel", "NS", "--window",

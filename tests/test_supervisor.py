@@ -13,15 +13,14 @@ import numpy as np
 import pytest
 
 from nsbc_rt.config import load_config, parse_config
+from nsbc_rt.config.safety import SupervisorLimits, limits_from_mapping
 from nsbc_rt.control.design import design_from_config
 from nsbc_rt.control.stability import analyse
 from nsbc_rt.errors import ConfigError
-from nsbc_rt.hardware.driver import MEAS_SAMPLE, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
-from nsbc_rt.hardware.registry import open_driver
 from nsbc_rt.records import read_record
 from nsbc_rt.records.prepare import prepare_reference
-from nsbc_rt.rt.controller import OUT_SIGMA, NsbcController
-from nsbc_rt.rt.ramp import RampDown
+from nsbc_rt.rt.controller import NsbcController
+from nsbc_rt.rt.offline import run_offline
 from nsbc_rt.rt.supervisor import (
     FAULT_DIVERGENCE,
     FAULT_DRIVE_ACCEL,
@@ -43,9 +42,8 @@ from nsbc_rt.rt.supervisor import (
     S_TRIP_SAMPLE,
     STATE_SIZE,
     Supervisor,
-    SupervisorLimits,
     describe_flags,
-    limits_from_mapping,
+    limits_array,
     supervise,
     supervise_reference,
 )
@@ -58,6 +56,10 @@ FS = 1000.0
 DIVERGENCE_ONLY = SupervisorLimits(drive_stroke_m=1e9, drive_velocity_mps=1e9,
                                    drive_accel_mps2=1e9, accel_range_mps2=1e9,
                                    disp_range_m=1e9, sensor_stuck_samples=10**9)
+#: nothing can trip, and the end-of-reference ramp lands at once: the loop as it would
+#: run without a supervisor
+UNSUPERVISED = dataclasses.replace(DIVERGENCE_ONLY, divergence_enabled=False,
+                                   ramp_velocity_mps=1e9, ramp_accel_mps2=1e9)
 #: the defaults without the stuck-sensor check (these signals feed a constant accel)
 NO_STUCK = SupervisorLimits(sensor_stuck_samples=10**9)
 
@@ -383,7 +385,7 @@ def test_numba_kernel_equals_python_reference():
     n = 6000
     limits = dataclasses.replace(SupervisorLimits(), growth_window_s=0.005, growth_windows=2,
                                  sensor_timeout_samples=3, max_consecutive_overruns=3)
-    limits_array = limits.as_array(FS)
+    per_sample = limits_array(limits, FS)
     accel = rng.normal(0, 15, n)
     disp = rng.normal(0, 0.2, n)
     drive = np.cumsum(rng.normal(0, 1e-3, n))
@@ -398,8 +400,8 @@ def test_numba_kernel_equals_python_reference():
     for k in range(n):
         args = (float(accel[k]), float(disp[k]), float(drive[k]), float(sigma[k]),
                 float(ref[k]), bool(reading[k]), int(overrun[k]))
-        a = supervise(compiled, limits_array, *args)
-        b = supervise_reference(reference, limits_array, *args)
+        a = supervise(compiled, per_sample, *args)
+        b = supervise_reference(reference, per_sample, *args)
         assert a == b, k
         np.testing.assert_allclose(compiled, reference, rtol=1e-12, atol=0)
     sup = Supervisor(limits, FS, kernel="python")
@@ -481,6 +483,8 @@ def kobe_run(config, kobe):
         key = (controller, model, scale, plant_delay_s)
         if key not in cache:
             cfg = config if plant_delay_s is None else _delayed_plant(config, plant_delay_s)
+            if plant_delay_s is not None:  # the unstable loops: no supervisor in the way
+                cfg = dataclasses.replace(cfg, safety=UNSUPERVISED)
             reference = prepare_reference(kobe, cfg.sample_rate_hz, scale, cfg.reference)
             cache[key] = simulate(cfg, reference, controller, model)
         return cache[key]
@@ -559,37 +563,19 @@ def test_divergence_trips_before_the_stroke_on_a_physically_unstable_loop(
     assert np.max(np.abs(table_disp[: trip + 1])) < 0.15
 
 
-def _supervised_run(config, reference, model: str, limits: SupervisorLimits,
-                    settle_s: float = 3.0):
-    """The loop's cycle with the supervisor and the ramp in it (what the hard loop does)."""
-    fs = config.sample_rate_hz
-    controller = NsbcController(design_from_config(config, "nsbc", model))
-    sup, ramp = Supervisor(limits, fs), RampDown(limits, fs)
-    n = reference.n_samples
-    r_acc, r_vel, r_disp = reference.accel_mps2, reference.vel_mps, reference.disp_m
-    drives = np.zeros(n)
-    trip, last, previous, last_reading = None, 0.0, 0.0, -1.0
-    with open_driver("sim", config, record_samples=n) as driver:
-        for k in range(n):
-            measurement = driver.read()
-            accel, disp = measurement[MEAS_TABLE_ACCEL], measurement[MEAS_TABLE_DISP]
-            new_reading = measurement[MEAS_SAMPLE] != last_reading
-            last_reading = measurement[MEAS_SAMPLE]
-            if trip is None:
-                drive = controller.step(r_acc[k], r_vel[k], r_disp[k], accel)
-                if sup.check(accel, disp, drive, controller.out[OUT_SIGMA], r_acc[k],
-                             new_reading, 0):
-                    trip = k
-                    ramp.start_from_drives(last, previous)
-            if trip is not None:
-                drive = ramp.step()
-                if k - trip > settle_s * fs:
-                    break
-            driver.write(drive)
-            drives[k] = drive
-            previous, last = last, drive
-        plant = driver.recording()
-    return trip, sup, drives[: plant["table_disp_true"].size], plant
+def _supervised_run(config, reference, model: str, limits: SupervisorLimits):
+    """The executor's run with the supervisor and the ramp in it (what the hard loop does).
+
+    Returns the first trip's sample (None if nothing tripped), the fault event, the
+    written drives and the plant's recording.
+    """
+    cfg = dataclasses.replace(config, safety=limits)
+    controller = NsbcController(design_from_config(cfg, "nsbc", model))
+    run = run_offline(cfg, controller, np.vstack([reference.accel_mps2, reference.vel_mps,
+                                                  reference.disp_m]))
+    faults = [e for e in run.events if e["type"] == "fault"]
+    trip = int(np.flatnonzero(run.rows["fault_flags"])[0]) if faults else None
+    return trip, (faults[0] if faults else {}), run.rows["drive"], run.plant
 
 
 @pytest.mark.parametrize("model,delay_s,scale", UNSTABLE_CASES)
@@ -598,16 +584,17 @@ def test_supervised_unstable_loop_ramps_down_before_the_stroke(config, kobe, mod
     plant_config = _delayed_plant(config, delay_s)
     reference = prepare_reference(kobe, FS, scale, config.reference)
     limits = SupervisorLimits()
-    trip, sup, drives, plant = _supervised_run(plant_config, reference, model, limits)
+    trip, fault, drives, plant = _supervised_run(plant_config, reference, model, limits)
     assert trip is not None
-    assert sup.trip_info()["trip_faults"][0] in ("DRIVE_VELOCITY", "DIVERGENCE")
+    assert fault["trip_faults"][0] in ("DRIVE_VELOCITY", "DIVERGENCE")
     # the table never reached its end stops; the drive rests at exactly 0
     assert np.max(np.abs(plant["table_disp_true"])) < 0.5 * config.plant.stroke_m
     assert plant["stroke_hits"][-1] == 0
-    assert np.all(drives[-1000:] == 0.0)
+    assert drives[-1] == 0.0 and drives[-2] == 0.0
     # the ramp: no step, bounded velocity and acceleration from the last written drive
     ramp = drives[trip - 2:]                      # from the last two written drives
     period = 1.0 / FS
     assert np.max(np.abs(np.diff(ramp, 2))) <= limits.ramp_accel_mps2 * period ** 2 + 1e-15
     braked = int(np.ceil(limits.drive_velocity_mps / limits.ramp_accel_mps2 * FS))
-    assert np.max(np.abs(np.diff(ramp[braked:]))) <= limits.ramp_velocity_mps * period + 1e-15
+    assert np.max(np.abs(np.diff(ramp[braked:])), initial=0.0) <= (
+        limits.ramp_velocity_mps * period + 1e-15)

@@ -13,6 +13,7 @@ import pytest
 from helpers import cli
 
 from nsbc_rt.config import PreflightConfig, load_config, parse_config
+from nsbc_rt.control.frf import Frf, save_frf
 from nsbc_rt.control.models import build_model, stick_state_g0d
 from nsbc_rt.control.stability import analyse
 from nsbc_rt.control.sweep import (
@@ -24,7 +25,6 @@ from nsbc_rt.control.sweep import (
     sweep,
 )
 from nsbc_rt.errors import ConfigError, ModelError
-from nsbc_rt.sysid.frf import Frf, save_frf
 
 REPO = Path(__file__).resolve().parents[1]
 SIM = REPO / "configs" / "paper-sim.toml"
@@ -54,8 +54,8 @@ def mode_frf(config, zeta: float, freq_hz: np.ndarray = FREQ, f_mode: float = 30
 
 
 # --------------------------------------------------------------------------- FRF files
-def test_frf_files_are_read_with_the_sysid_reader(tmp_path):
-    # one reader of frf.npz (nsbc_rt.sysid.frf.load_frf); its errors become ModelError
+def test_frf_files_are_read_with_the_one_reader(tmp_path):
+    # one reader of frf.npz (nsbc_rt.control.frf.load_frf); its errors become ModelError
     config = load_config(SIM)
     frf = mode_frf(config, 0.08)
     back = read_plant_frf(write_exact(tmp_path / "a.npz", frf))
@@ -215,7 +215,7 @@ def test_cli_sweep_json_text_and_plots(tmp_path):
 @pytest.mark.slow
 def test_sweep_on_an_identified_frf_flags_lm1_and_its_recommendation_is_stable(
         record_path, experiment_frf):
-    # issue 6, must show: stability --sweep against the small-amplitude FRF that
+    # stability --sweep against the small-amplitude FRF that
     # nsbc-rt identify measures on the table with its effects flags LM1 and recommends
     # a scale that is stable in simulation (conftest experiment_frf: 10 mm peak, 120 s,
     # the smallest amplitude the analysis can use)

@@ -10,6 +10,7 @@ import pytest
 import scipy.signal
 
 from nsbc_rt.config import load_config
+from nsbc_rt.control.frf import Frf
 from nsbc_rt.control.models import stick_state_g0d
 from nsbc_rt.sysid.fit import (
     FitError,
@@ -21,7 +22,6 @@ from nsbc_rt.sysid.fit import (
     sanathanan_koerner,
     with_values,
 )
-from nsbc_rt.sysid.frf import Frf
 
 REPO = Path(__file__).resolve().parents[1]
 FS = 1000.0

@@ -13,11 +13,11 @@ from helpers import cli
 
 from nsbc_rt.config import load_config, parse_config
 from nsbc_rt.control.design import design_from_config
+from nsbc_rt.control.frf import load_frf
 from nsbc_rt.control.models import build_model
 from nsbc_rt.errors import ModelError
 from nsbc_rt.rt.controller import NsbcController
 from nsbc_rt.sysid.excitation import ExcitationError
-from nsbc_rt.sysid.frf import load_frf
 from nsbc_rt.sysid.identify import (
     IdentifyOptions,
     identify,

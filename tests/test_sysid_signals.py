@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import scipy.signal
 
+from nsbc_rt.control.frf import Frf, FrfError, load_frf, save_frf
 from nsbc_rt.sysid.excitation import ExcitationError, band_limited_random
-from nsbc_rt.sysid.frf import Frf, FrfError, estimate_frf, load_frf, save_frf
+from nsbc_rt.sysid.frf import estimate_frf
 
 FS = 1000.0
 

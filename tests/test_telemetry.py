@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from nsbc_rt.config import MetricsConfig
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.metrics import fourier_similarity, time_similarity
 from nsbc_rt.rt.ring import DEFAULT_DIR, FIELD_INDEX, N_FIELDS, SAMPLE_FIELDS, EventRing, SampleRing
@@ -375,7 +376,9 @@ def test_run_stats_match_the_metrics():
     assert math.isclose(stats.S_t, time_similarity(ref, meas), rel_tol=1e-12)
     stats.update_sf(time.monotonic(), force=True)
     assert stats.sf_samples == 4000
-    assert math.isclose(stats.S_f, fourier_similarity(ref, meas, fs), rel_tol=1e-12)
+    assert stats.band_hz == tm.DEFAULT_BAND_HZ == MetricsConfig().band_hz
+    assert math.isclose(stats.S_f, fourier_similarity(ref, meas, fs, stats.band_hz),
+                        rel_tol=1e-12)
     latency = stats.latency.stats()  # the last 1 s = 500 samples
     assert latency["window_samples"] == 500 and latency["max"] == rows.shape[0] - 1
     assert math.isclose(latency["p50"], np.percentile(np.arange(3650, 4150), 50))

@@ -28,6 +28,23 @@ Checks, each counted (:meth:`CanDriver.statistics`):
 - the accelerometers' mean is the table acceleration; if they differ by more than
   ``accel_disagree_mps2`` the reading has ``STATUS_SENSOR_DISAGREE`` (``disagree``);
 - a gateway fault (watchdog latched, fault frame) sets ``STATUS_GATEWAY_FAULT``.
+
+Lifecycle (:mod:`nsbc_rt.hardware.driver`):
+
+- ``configure`` loads the DBC and opens the bus (the gateway's sensor frames
+  are read and drive frames written from then on: zero while not ACTIVE);
+- ``activate`` (ARM) refuses, with the reason, when the gateway has not sent a
+  valid heartbeat within :data:`ACTIVATE_HEARTBEAT_PERIODS` heartbeat periods
+  or reports a fault (watchdog latched, a fault frame); otherwise it sends the
+  controller heartbeat with ``NodeState`` = enabled at once, which enables the
+  gateway's amplifier: from then on it follows the drive frames;
+- ``deactivate`` sends a zero drive frame and the heartbeat with ``NodeState``
+  = idle: the gateway holds its output at zero (ramping there if needed) and
+  ignores drive frames until the next activation;
+- ``close`` deactivates and shuts the bus down (unless it was passed in).
+
+Every controller heartbeat carries the lifecycle's ``NodeState``: enabled while
+ACTIVE, idle otherwise (see docs/CAN.md).
 """
 
 from __future__ import annotations
@@ -40,12 +57,15 @@ import numpy as np
 from nsbc_rt.drivers.can.protocol import (
     GW_STATUS_STROKE_LIMIT,
     GW_STATUS_WATCHDOG,
+    NODE_ENABLED,
     NODE_IDLE,
-    NODE_RUNNING,
+    NODE_OK,
+    NODE_WATCHDOG,
+    describe_gateway_faults,
     load_protocol,
 )
+from nsbc_rt.drivers.can.settings import CanSettings
 
-from nsbc_rt.config.driver import CanConfig
 from nsbc_rt.errors import DriverError
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
@@ -71,9 +91,11 @@ _C = {name: i for i, name in enumerate(COUNTERS)}
 
 #: read() waits at least this fraction of a sample period for a frame before it bridges
 MIN_WAIT_PERIODS = 0.25
+#: activate() refuses unless a gateway heartbeat came within this many heartbeat periods
+ACTIVATE_HEARTBEAT_PERIODS = 3.0
 
 
-def open_bus(config: CanConfig) -> pycan.BusABC:
+def open_bus(config: CanSettings) -> pycan.BusABC:
     """``can.Bus`` for the settings; one clear error naming interface and channel.
 
     Not real-time.
@@ -97,32 +119,59 @@ class CanDriver(Driver):
     ----------
     sample_rate_hz
         fs [Hz]; the gateway sends one sensor sample per period T = 1/fs.
-    can
-        ``[driver.can]`` settings (python-can bus, DBC, bridging, heartbeat).
-    system, plant
-        Accepted for the registry's common signature; unused.
+    settings
+        ``[driver.can]`` (python-can bus, DBC, bridging, heartbeat); None: the
+        defaults of :class:`~nsbc_rt.drivers.can.settings.CanSettings`.
     bus
         An already open python-can bus to use instead of opening one (tests);
         it is not shut down by :meth:`close`.
     latency_capacity
         Round trips (sensor frame received -> drive frame sent) kept [samples].
 
-    Raises
-    ------
-    DriverError
-        If the bus cannot be opened; :class:`~nsbc_rt.drivers.can.protocol.ProtocolError`
-        if the DBC does not match.
+    Nothing is opened here: :meth:`configure` loads the DBC and opens the bus.
     """
 
     hardware_paced = True
 
-    def __init__(self, *, sample_rate_hz: float, can: CanConfig | None = None,
-                 system: Any = None, plant: Any = None, bus: pycan.BusABC | None = None,
-                 latency_capacity: int = 1 << 20) -> None:
+    def __init__(self, sample_rate_hz: float, settings: CanSettings | None = None, *,
+                 bus: pycan.BusABC | None = None, latency_capacity: int = 1 << 20) -> None:
         super().__init__(sample_rate_hz)
-        self.config = config = can or CanConfig()
-        self.protocol = load_protocol(config.dbc or None)
-        p = self.protocol
+        self.settings = settings = settings if settings is not None else CanSettings()
+        self.protocol: Any = None
+        self._own_bus = bus is None
+        self.bus: pycan.BusABC | None = bus
+        self._measurement = np.zeros(MEASUREMENT_SIZE)
+        self.counters = np.zeros(len(COUNTERS), dtype=np.int64)
+        self._period_ns = round(1e9 / self.sample_rate_hz)
+        self._timeout_ns = round(settings.timeout_periods * self._period_ns)
+        self._min_wait_ns = round(MIN_WAIT_PERIODS * self._period_ns)
+        self._oversleep_ns = self._period_ns // 2
+        self._hb_every = max(1, round(settings.heartbeat_s * self.sample_rate_hz))
+        self._hb_fresh_ns = round(ACTIVATE_HEARTBEAT_PERIODS * settings.heartbeat_s * 1e9)
+        self._round_trip = np.zeros(max(1, int(latency_capacity)), dtype=np.int64)
+        self._n_round_trip = 0
+        self._run_round_trip = 0
+        self._run_base = np.zeros_like(self.counters)
+        #: the controller heartbeat's NodeState: NODE_ENABLED while ACTIVE, else NODE_IDLE
+        self.node_state = NODE_IDLE
+        self.activations = 0
+        self.deactivations = 0
+        self._reset_state()
+
+    def _on_configure(self) -> None:
+        """Load the DBC, build the frames, open the bus (unless one was passed in).
+
+        Not real-time.
+
+        Raises
+        ------
+        DriverError
+            If the bus cannot be opened (naming interface and channel), or
+            :class:`~nsbc_rt.drivers.can.protocol.ProtocolError` if the DBC does
+            not match the protocol.
+        """
+        settings = self.settings
+        self.protocol = p = load_protocol(settings.dbc or None)
         self._accel, self._disp = p["SENSOR_ACCEL"], p["SENSOR_DISP"]
         self._drive, self._hb = p["DRIVE_CMD"], p["HEARTBEAT_CONTROLLER"]
         self._hb_gw, self._fault = p["HEARTBEAT_GATEWAY"], p["GATEWAY_FAULT"]
@@ -131,25 +180,14 @@ class CanDriver(Driver):
         self._own_ids = frozenset((self._drive.frame_id, self._hb.frame_id))
         self._accel_scale = self._accel.scale[0]
         self._disp_scale = self._disp.scale[0]
-        self._disagree_raw = config.accel_disagree_mps2 / self._accel_scale
-        self._own_bus = bus is None
-        self.bus = open_bus(config) if bus is None else bus
-        self._measurement = np.zeros(MEASUREMENT_SIZE)
-        self.counters = np.zeros(len(COUNTERS), dtype=np.int64)
+        self._disagree_raw = settings.accel_disagree_mps2 / self._accel_scale
         self._drive_msg = pycan.Message(arbitration_id=self._drive.frame_id,
                                         is_extended_id=False,
                                         data=bytearray(self._drive.length))
         self._hb_msg = pycan.Message(arbitration_id=self._hb.frame_id, is_extended_id=False,
                                      data=bytearray(self._hb.length))
-        self._period_ns = round(1e9 / self.sample_rate_hz)
-        self._timeout_ns = round(config.timeout_periods * self._period_ns)
-        self._min_wait_ns = round(MIN_WAIT_PERIODS * self._period_ns)
-        self._oversleep_ns = self._period_ns // 2
-        self._hb_every = max(1, round(config.heartbeat_s * self.sample_rate_hz))
-        self._round_trip = np.zeros(max(1, int(latency_capacity)), dtype=np.int64)
-        self._n_round_trip = 0
-        self._run_round_trip = 0
-        self._run_base = np.zeros_like(self.counters)
+        if self.bus is None:
+            self.bus = open_bus(settings)
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -168,7 +206,9 @@ class CanDriver(Driver):
         self._rx_ns = 0
         self._fresh = False
         self._gateway_fault = False
+        self._gateway_fault_code = 0
         self._gateway_state = -1
+        self._gateway_hb_ns = 0
         self._writes = 0
         self._alive = 0
 
@@ -229,9 +269,13 @@ class CanDriver(Driver):
                 c[C_GW_HB] += 1
                 self._gateway_state = data[0]
                 self._gateway_fault = data[0] != 0
+                if not self._gateway_fault:
+                    self._gateway_fault_code = 0
+                self._gateway_hb_ns = time.monotonic_ns()
             else:
                 c[C_GW_FAULTS] += 1
                 self._gateway_fault = True
+                self._gateway_fault_code = data[0] | data[1] << 8
             return False
         elif can_id in self._own_ids:
             return False  # our own frames (receive_own_messages) or another controller's
@@ -289,7 +333,7 @@ class CanDriver(Driver):
         the rest counted ``missing``).  Real-time.
         """
         ahead = (self._pend_counter - self._last16) & 0xFFFF
-        if ahead > 1 and self._bridged_run < self.config.bridge_samples:
+        if ahead > 1 and self._bridged_run < self.settings.bridge_samples:
             self.counters[C_MISSING] += 1
             self._bridge()
             self._deadline_ns = time.monotonic_ns() + self._timeout_ns
@@ -346,7 +390,7 @@ class CanDriver(Driver):
         self._fresh = False
         if not self._synced:
             return m
-        if self._bridged_run < self.config.bridge_samples and not self._lost:
+        if self._bridged_run < self.settings.bridge_samples and not self._lost:
             self._bridge()
         else:
             self._lost = True
@@ -360,7 +404,7 @@ class CanDriver(Driver):
         self._bridged_run += 1
         self._fresh = False
         self.counters[C_BRIDGED] += 1
-        if self.config.bridge == "extrapolate":
+        if self.settings.bridge == "extrapolate":
             m[MEAS_TABLE_ACCEL] += self._slope_accel
             m[MEAS_TABLE_DISP] += self._slope_disp
         self._sample += 1
@@ -371,8 +415,10 @@ class CanDriver(Driver):
     def write(self, drive_m: float) -> None:
         """Send DRIVE_CMD u[k] = ``drive_m`` [m] answering the last sample; heartbeat.
 
-        Real-time: packs into the preallocated frame; one bus ``send`` (two on
-        heartbeat samples); a send error is counted, never raised.
+        Every ``heartbeat_s`` the controller heartbeat goes out with the
+        lifecycle's ``NodeState`` (:attr:`node_state`).  Real-time: packs into
+        the preallocated frame; one bus ``send`` (two on heartbeat samples); a
+        send error is counted, never raised.
         """
         msg = self._drive_msg
         self._drive.pack_into(msg.data, drive_m, self._last16)
@@ -387,15 +433,89 @@ class CanDriver(Driver):
             self._fresh = False
         self._writes += 1
         if self._writes >= self._hb_every:
-            self._writes = 0
-            self._alive = (self._alive + 1) & 0xFF
-            hb = self._hb_msg
-            self._hb.pack_into(hb.data, NODE_RUNNING if drive_m != 0.0 else NODE_IDLE,
-                               self._alive)
-            try:
-                self.bus.send(hb)
-            except pycan.CanError:
-                self.counters[C_TX_ERRORS] += 1
+            self._heartbeat()
+
+    def _heartbeat(self) -> bool:
+        """Send the controller heartbeat with :attr:`node_state`; False if the send failed.
+
+        Real-time: packs into the preallocated frame, one bus ``send``; a send
+        error is counted, never raised.
+        """
+        self._writes = 0
+        self._alive = (self._alive + 1) & 0xFF
+        hb = self._hb_msg
+        self._hb.pack_into(hb.data, self.node_state, self._alive)
+        try:
+            self.bus.send(hb)
+        except pycan.CanError:
+            self.counters[C_TX_ERRORS] += 1
+            return False
+        return True
+
+    # ------------------------------------------------------------------ lifecycle
+    def _on_activate(self) -> None:
+        """Enable the gateway: check it is alive and healthy, send the enable heartbeat.
+
+        Judged from the frames :meth:`read` has taken (it does not wait for
+        new ones): the gateway's last valid heartbeat must be younger than
+        :data:`ACTIVATE_HEARTBEAT_PERIODS` heartbeat periods and report no
+        fault, and no ``GATEWAY_FAULT`` frame may have come since.  Then one
+        heartbeat with ``NodeState`` = enabled goes out at once.  Not per
+        sample; one bus ``send``, no waiting.
+
+        Raises
+        ------
+        DriverError
+            Refusing the arm, with the reason: the gateway is silent, its
+            heartbeat is too old, it reports a fault, or the enable heartbeat
+            cannot be sent.
+        """
+        where = f"interface {self.settings.interface!r}, channel {self.settings.channel!r}"
+        if self._gateway_hb_ns == 0:
+            raise DriverError(f"the table's CAN gateway is silent: no gateway heartbeat on "
+                              f"the bus ({where}) since the driver opened; is the gateway "
+                              "powered and connected (for the simulated table: is "
+                              "`nsbc-rt plant` running on this bus)?")
+        age_s = (time.monotonic_ns() - self._gateway_hb_ns) * 1e-9
+        if age_s * 1e9 > self._hb_fresh_ns:
+            raise DriverError(f"the table's CAN gateway went silent: its last heartbeat is "
+                              f"{age_s:.2f} s old (expected every "
+                              f"{self.settings.heartbeat_s:g} s; {where})")
+        if self._gateway_fault or self._gateway_state != NODE_OK:
+            if self._gateway_fault_code:
+                what = ", ".join(describe_gateway_faults(self._gateway_fault_code))
+            elif self._gateway_state == NODE_WATCHDOG:
+                what = "watchdog latched"
+            else:
+                what = f"heartbeat NodeState {self._gateway_state}"
+            raise DriverError(f"the table's CAN gateway reports a fault ({what}); it ramps its "
+                              "output to zero and clears once it receives zero drive frames "
+                              "again: arm again in a moment")
+        self.node_state = NODE_ENABLED
+        if not self._heartbeat():
+            self.node_state = NODE_IDLE
+            raise DriverError(f"cannot send the enable heartbeat to the table's CAN gateway "
+                              f"({where}): the bus refuses to transmit")
+        self.activations += 1
+
+    def _on_deactivate(self) -> None:
+        """Disable the gateway: a zero drive frame, then the idle heartbeat.
+
+        The gateway then holds its output at zero and ignores drive frames
+        until the next activation.  Not per sample; two frames sent, no
+        waiting; send errors are counted (``tx_errors``), never raised.
+        """
+        enabled = self.node_state == NODE_ENABLED
+        self.node_state = NODE_IDLE
+        msg = self._drive_msg
+        self._drive.pack_into(msg.data, 0.0, self._last16)
+        try:
+            self.bus.send(msg)
+        except pycan.CanError:
+            self.counters[C_TX_ERRORS] += 1
+        self._heartbeat()
+        if enabled:  # not after a refused activation (the base class deactivates then too)
+            self.deactivations += 1
 
     def mark_run_start(self) -> None:
         """A run starts: :meth:`statistics` counts from here.  Not per sample."""
@@ -408,7 +528,8 @@ class CanDriver(Driver):
         the driver opened), the gateway's state, round-trip percentiles [us]."""
         counts = self.counters - self._run_base
         stats: dict[str, Any] = {name: int(counts[i]) for i, name in enumerate(COUNTERS)}
-        stats["gateway_state"] = int(self._gateway_state)
+        stats.update(gateway_state=int(self._gateway_state), node_state=int(self.node_state),
+                     activations=self.activations, deactivations=self.deactivations)
         trips = self.round_trips_us(since_run_start=True)
         if trips.size:
             stats["round_trip_us"] = {"p50": float(np.percentile(trips, 50)),
@@ -427,10 +548,14 @@ class CanDriver(Driver):
 
     @classmethod
     def from_config(cls, config: Any, **overrides: Any) -> CanDriver:
-        """The CAN backend of a loaded config (``[driver.can]``, ``[loop]``)."""
-        can = config.driver.can if config.driver is not None else None
-        return cls(sample_rate_hz=config.sample_rate_hz, can=can, **overrides)
+        """The CAN backend of a loaded config (``[driver.can]``, ``[loop]``; not configured).
+
+        ``overrides`` are the keyword options of :class:`CanDriver` (``bus``,
+        ``latency_capacity``).  Not real-time.
+        """
+        return cls(config.sample_rate_hz, config.driver.settings_of("can"), **overrides)
 
     def _on_close(self) -> None:
-        if self._own_bus:
+        """Shut the bus down if the driver opened it.  Not real-time."""
+        if self._own_bus and self.bus is not None:
             self.bus.shutdown()

@@ -5,12 +5,16 @@ own clock, like the DAQ/amplifier gateway of a real rig:
 
 1. take every frame received since the last tick: the newest valid ``DRIVE_CMD``
    is the command (older ones are ``stale_drives``), a valid drive or controller
-   heartbeat feeds the watchdog;
-2. watchdog: with no valid drive frame or heartbeat for ``gateway_watchdog_s`` it
-   latches, sends ``GATEWAY_FAULT`` and ramps its output to zero at
-   ``gateway_ramp_mps``, as an amplifier interlock would.  It unlatches when drive
-   frames come back commanding zero (the controller is idle again);
-3. if the drive answering the last sample is not in yet, wait for it up to
+   heartbeat feeds the watchdog, and the controller heartbeat's ``NodeState``
+   enables the amplifier (1, the controller's driver is ACTIVE: armed) or
+   disables it (0, idle).  Disabled, the gateway holds its output at zero,
+   ramping there at ``gateway_ramp_mps`` if it was moving, and does not follow
+   the drive frames (``drives_ignored``); it starts disabled;
+2. watchdog, while enabled: with no valid drive frame or heartbeat for
+   ``gateway_watchdog_s`` it latches, sends ``GATEWAY_FAULT`` and ramps its output
+   to zero at ``gateway_ramp_mps``, as an amplifier interlock would.  It unlatches
+   when drive frames come back commanding zero (the controller is idle again);
+3. if the drive answering the last sample is not in yet (enabled), wait for it up to
    ``gateway_drive_wait_s`` past the tick (the sample and its sensor frames are then
    that much late; the plant's time is not stretched, only the frames' timing);
    then advance the plant over the period with the held output (``drive_late``
@@ -38,14 +42,17 @@ import can as pycan
 import numpy as np
 from nsbc_rt.drivers.can.protocol import (
     FAULT_WATCHDOG,
+    GW_STATUS_DISABLED,
     GW_STATUS_DRIVE_LATE,
     GW_STATUS_STROKE_LIMIT,
     GW_STATUS_WATCHDOG,
+    NODE_ENABLED,
+    NODE_OK,
     NODE_WATCHDOG,
     Protocol,
 )
+from nsbc_rt.drivers.can.settings import CanSettings
 
-from nsbc_rt.config.driver import CanConfig
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import (
     MEAS_STATUS,
@@ -58,10 +65,11 @@ from nsbc_rt.hardware.driver import (
 GATEWAY_COUNTERS = ("ticks", "drive_frames", "drive_late", "stale_drives", "crc_errors",
                     "bad_length", "unknown_ids", "controller_heartbeats", "watchdog_trips",
                     "sensor_frames_sent", "frames_dropped", "frames_corrupted",
-                    "frames_delayed", "stale_counters_sent", "silent_ticks", "tx_errors")
+                    "frames_delayed", "stale_counters_sent", "silent_ticks", "tx_errors",
+                    "drives_ignored", "enables")
 (G_TICKS, G_DRIVES, G_LATE, G_STALE, G_CRC, G_LENGTH, G_UNKNOWN, G_HB, G_TRIPS, G_SENT,
- G_DROPPED, G_CORRUPTED, G_DELAYED, G_STALE_SENT, G_SILENT, G_TX_ERRORS) = range(
-    len(GATEWAY_COUNTERS))
+ G_DROPPED, G_CORRUPTED, G_DELAYED, G_STALE_SENT, G_SILENT, G_TX_ERRORS, G_IGNORED,
+ G_ENABLES) = range(len(GATEWAY_COUNTERS))
 #: a commanded drive this small counts as "zero" when unlatching the watchdog [m]
 UNLATCH_DRIVE_M = 1e-6
 _NOISE_BLOCK = 4096
@@ -133,8 +141,8 @@ class Gateway:
         The simulated table (at rest at sample 0).
     protocol
         Packers from the DBC.
-    config
-        ``[driver.can]``: heartbeat period, watchdog time and ramp speed.
+    settings
+        ``[driver.can]``: heartbeat period, watchdog time, ramp speed, drive wait.
     bus
         An open python-can bus.
     faults
@@ -143,8 +151,9 @@ class Gateway:
         rms of the noise that splits the reading between the two accelerometers.
     """
 
-    def __init__(self, plant: Any, protocol: Protocol, config: CanConfig, bus: pycan.BusABC,
-                 faults: GatewayFaults | None = None, accel_noise_rms_mps2: float = 0.02):
+    def __init__(self, plant: Any, protocol: Protocol, settings: CanSettings,
+                 bus: pycan.BusABC, faults: GatewayFaults | None = None,
+                 accel_noise_rms_mps2: float = 0.02):
         self.plant = plant
         self.fs = plant.sample_rate_hz
         self.bus = bus
@@ -166,10 +175,10 @@ class Gateway:
         self._hb_msg, self._fault_msg = message(self._hb), message(self._fault)
         self.counters = np.zeros(len(GATEWAY_COUNTERS), dtype=np.int64)
         self._period_ns = round(1e9 / self.fs)
-        self._watchdog_ns = round(config.gateway_watchdog_s * 1e9)
-        self._wait_ns = round(config.gateway_drive_wait_s * 1e9)
-        self._ramp_step = config.gateway_ramp_mps / self.fs
-        self._hb_every = max(1, round(config.heartbeat_s * self.fs))
+        self._watchdog_ns = round(settings.gateway_watchdog_s * 1e9)
+        self._wait_ns = round(settings.gateway_drive_wait_s * 1e9)
+        self._ramp_step = settings.gateway_ramp_mps / self.fs
+        self._hb_every = max(1, round(settings.heartbeat_s * self.fs))
         self._rng = np.random.default_rng(self.faults.seed)
         self._split_rms = float(accel_noise_rms_mps2)
         self._split = np.zeros(_NOISE_BLOCK)
@@ -180,6 +189,8 @@ class Gateway:
         self.command_m = 0.0            # the newest valid command [m]
         self._command_counter = -1      # its SampleCounter (unwrapped against k)
         self._answered = False          # the drive for the last sample has arrived
+        #: the amplifier follows the drive frames (the controller heartbeat says enabled)
+        self.enabled = False
         self.latched = False
         self._fault_count = 0
         self._alive = 0
@@ -197,11 +208,12 @@ class Gateway:
         c = self.counters
         c[G_TICKS] += 1
         self._receive(now)
-        if not self._answered and not self.latched and self._wait_ns:
+        following = self.enabled and not self.latched
+        if following and not self._answered and self._wait_ns:
             self._wait_for_drive(now + self._wait_ns)
-        if not self.latched and now - self._last_valid_ns > self._watchdog_ns:
+        if following and now - self._last_valid_ns > self._watchdog_ns:
             self._trip()
-        if self.latched:
+        if self.latched or not self.enabled:  # hold zero: ramp there first
             out = self.output_m
             step = self._ramp_step
             self.output_m = 0.0 if -step <= out <= step else out - step if out > 0 else (
@@ -250,6 +262,11 @@ class Gateway:
         self._last_valid_ns = now
         if can_id == self._hb_ctl_id:
             c[G_HB] += 1
+            enabled = data[0] == NODE_ENABLED
+            if enabled and not self.enabled:
+                c[G_ENABLES] += 1
+                self.command_m = 0.0  # nothing followed from before the enable
+            self.enabled = enabled
             return
         c[G_DRIVES] += 1
         raw, counter, _ = packer.unpack(data)
@@ -261,12 +278,16 @@ class Gateway:
             c[G_STALE] += 1
             return
         self._command_counter = answered
-        self.command_m = raw * self._drive_scale
         if behind == 0:
             self._answered = True
-        if self.run_started_sample is None and raw != 0:
-            self.run_started_sample = self.sample
-        if self.latched and -UNLATCH_DRIVE_M < self.command_m < UNLATCH_DRIVE_M:
+        drive = raw * self._drive_scale
+        if self.enabled:
+            self.command_m = drive
+            if self.run_started_sample is None and raw != 0:
+                self.run_started_sample = self.sample
+        else:
+            c[G_IGNORED] += 1
+        if self.latched and -UNLATCH_DRIVE_M < drive < UNLATCH_DRIVE_M:
             self.latched = False  # the controller is back and commands zero
 
     def _wait_for_drive(self, until_ns: int) -> None:
@@ -289,7 +310,8 @@ class Gateway:
 
     def _heartbeat(self) -> None:
         self._alive = (self._alive + 1) & 0xFF
-        self._hb.pack_into(self._hb_msg.data, NODE_WATCHDOG if self.latched else 0, self._alive)
+        self._hb.pack_into(self._hb_msg.data, NODE_WATCHDOG if self.latched else NODE_OK,
+                           self._alive)
         self._send(self._hb_msg)
         if self.latched:  # repeat the fault while latched
             self._send(self._fault_msg)
@@ -338,6 +360,8 @@ class Gateway:
             status |= GW_STATUS_STROKE_LIMIT
         if self.latched:
             status |= GW_STATUS_WATCHDOG
+        if not self.enabled:
+            status |= GW_STATUS_DISABLED
         if self._late:
             status |= GW_STATUS_DRIVE_LATE
         accel = m[MEAS_TABLE_ACCEL]
@@ -393,8 +417,10 @@ class Gateway:
             self._send(msg)
 
     def statistics(self) -> dict[str, Any]:
-        """Counters (:data:`GATEWAY_COUNTERS`), the sample, the output, the watchdog."""
+        """Counters (:data:`GATEWAY_COUNTERS`), the sample, the output, the watchdog,
+        the amplifier enable."""
         stats: dict[str, Any] = {n: int(self.counters[i])
                                  for i, n in enumerate(GATEWAY_COUNTERS)}
-        stats.update(sample=self.sample, output_m=self.output_m, latched=self.latched)
+        stats.update(sample=self.sample, output_m=self.output_m, latched=self.latched,
+                     enabled=self.enabled)
         return stats

@@ -40,14 +40,34 @@ EXPECTED: dict[str, tuple[str, ...]] = {
 GW_STATUS_STROKE_LIMIT = 0x01
 GW_STATUS_WATCHDOG = 0x02
 GW_STATUS_DRIVE_LATE = 0x04
+#: the amplifier is disabled (the controller heartbeat says idle): output held at zero
+GW_STATUS_DISABLED = 0x08
 #: ``GATEWAY_FAULT.FaultCode`` bits
 FAULT_WATCHDOG = 0x01
 FAULT_STROKE_LIMIT = 0x02
 FAULT_AMPLIFIER_OFF = 0x04
-#: ``HEARTBEAT_*.NodeState``
+#: ``FaultCode`` bit names, lowest bit first (see :func:`describe_gateway_faults`)
+FAULT_CODE_NAMES = ("drive watchdog expired", "stroke limit", "amplifier off")
+#: ``HEARTBEAT_CONTROLLER.NodeState``: the controller's driver is not ACTIVE (disarmed);
+#: the gateway holds its output at zero and ignores drive frames
 NODE_IDLE = 0
-NODE_RUNNING = 1
+#: ``HEARTBEAT_CONTROLLER.NodeState``: the controller's driver is ACTIVE (armed); the
+#: gateway's amplifier is enabled and follows the drive frames
+NODE_ENABLED = 1
+#: ``HEARTBEAT_GATEWAY.NodeState``: all well
+NODE_OK = 0
+#: ``HEARTBEAT_GATEWAY.NodeState``: the drive watchdog is latched (output ramping to zero)
 NODE_WATCHDOG = 1
+
+
+def describe_gateway_faults(code: int) -> list[str]:
+    """Names of the ``FaultCode`` bits set in ``code``, lowest first (unknown bits by number).
+
+    Not real-time.
+    """
+    names = [name for bit, name in enumerate(FAULT_CODE_NAMES) if code >> bit & 1]
+    names += [f"bit {bit}" for bit in range(len(FAULT_CODE_NAMES), 16) if code >> bit & 1]
+    return names
 
 
 class ProtocolError(DriverError, ValueError):

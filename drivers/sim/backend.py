@@ -14,6 +14,11 @@ reading ``read`` returns, never on the simulated table; the hard loop calls
 :meth:`SimPlantDriver.mark_run_start` at each run start, from which the faults
 are timed by default.  Without faults the reading is the plant's own array and
 nothing is added per sample.
+
+Lifecycle (:mod:`nsbc_rt.hardware.driver`): the plant is built at construction,
+so ``configure`` acquires nothing; ``activate`` and ``deactivate`` only count
+(``statistics()``): the simulated table has no amplifier to enable, and an
+armed table moves exactly as a disarmed one under the same drive.
 """
 
 from __future__ import annotations
@@ -41,9 +46,10 @@ from nsbc_rt.drivers.sim.layout import (
     RS_Z2,
     STOREY_REPORTS,
 )
-from nsbc_rt.drivers.sim.plant import Plant, advance_recording_numba
+from nsbc_rt.drivers.sim.plant import Plant, advance_io
+from nsbc_rt.drivers.sim.settings import PlantConfig
 
-from nsbc_rt.config import PlantConfig, SystemParams
+from nsbc_rt.config import SystemParams
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import (
     MEAS_TABLE_ACCEL,
@@ -106,6 +112,8 @@ class SimPlantDriver(Driver):
             self._measurement = self.faults.out
         else:
             self._measurement = self.plant.measurement
+        self.activations = 0
+        self.deactivations = 0
 
     @classmethod
     def from_config(cls, config: Config, *, plant: PlantConfig | None = None,
@@ -165,7 +173,7 @@ class SimPlantDriver(Driver):
         plant = self.plant
         if self.faults is not None or plant.kernel != "numba":
             return None
-        return CompiledIo(advance=advance_recording_numba, buffer=plant.buffer,
+        return CompiledIo(advance=advance_io, buffer=plant.buffer,
                           record=self._record, measurement=self._measurement,
                           sample=lambda: plant.sample_index, budget=plant.compiled_budget,
                           commit=self._commit_compiled)
@@ -186,7 +194,24 @@ class SimPlantDriver(Driver):
         if self.faults is not None:
             self.faults.mark_run_start(self.plant.sample_index)
 
+    # ------------------------------------------------------------------ lifecycle
+    def _on_activate(self) -> None:
+        """Count the activation; the simulated table has no amplifier to enable.
+
+        Nothing that changes the plant's numbers: a run is the same whether
+        or not the driver was activated.  Not per sample, no allocation.
+        """
+        self.activations += 1
+
+    def _on_deactivate(self) -> None:
+        """Count the deactivation (nothing else; see :meth:`_on_activate`)."""
+        self.deactivations += 1
+
     # ------------------------------------------------------------------ not per sample
+    def statistics(self) -> dict[str, int]:
+        """The lifecycle counters: ``activations`` and ``deactivations`` since construction."""
+        return {"activations": self.activations, "deactivations": self.deactivations}
+
     @property
     def sample_index(self) -> int:
         """k of the measurement that :meth:`read` returns."""

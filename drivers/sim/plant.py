@@ -110,11 +110,12 @@ from nsbc_rt.drivers.sim.layout import (
     report_size,
     split_delay,
 )
+from nsbc_rt.drivers.sim.settings import PlantConfig
 from nsbc_rt.drivers.sim.table_effects import bearing_force, mode_damping, table_drive
-from numba import njit
+from numba import carray, cfunc, njit
 from numba.extending import register_jitable
 
-from nsbc_rt.config import PlantConfig, SystemParams
+from nsbc_rt.config import SystemParams
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
@@ -124,6 +125,7 @@ from nsbc_rt.hardware.driver import (
     MEASUREMENT_SIZE,
     STATUS_STROKE_LIMIT,
 )
+from nsbc_rt.rt.compiled_cycle import IO_SIGNATURE
 
 # --------------------------------------------------------------------------- the dynamics
 # The per-sample advance is written once, on a plain indexable sequence: a
@@ -448,6 +450,20 @@ def advance_recording_numba(buf: np.ndarray, record: np.ndarray, sample: int,
         for i in range(record.shape[1] - 1):
             row[1 + i] = buf[out + i]
     advance_numba(buf, sample, drive)
+
+
+@cfunc(IO_SIGNATURE, cache=True, nogil=True, error_model="numpy")
+def advance_io(buffer, buffer_len, record, record_rows, record_cols, sample, drive):
+    """:func:`advance_recording_numba` as the executor's compiled I/O (C-callable).
+
+    The arguments are the addresses and shapes of the plant's buffer and of the
+    driver's recording (float64, C order); see
+    :data:`nsbc_rt.rt.compiled_cycle.IO_SIGNATURE`.  Real-time: no allocation.
+    """
+    advance_recording_numba(carray(buffer, (buffer_len,), dtype=np.float64),
+                            carray(record, (record_rows, record_cols), dtype=np.float64),
+                            sample, drive)
+
 
 KERNELS = ("numba", "python")
 

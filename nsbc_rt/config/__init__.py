@@ -12,14 +12,15 @@ Layout of a config file (see ``configs/paper-sim.toml`` for a complete one)::
     [[system.storey]]
     [models.NAME] linear models for the controller (physical or transfer function)
     [controller]  F_sigma band and order, optional error feedback
-    [plant]       the simulated plant (nonlinear extras, noise, integration step)
-    [plant.friction], [[plant.storey]]
-    [plant.faults]  sensor faults the simulated plant injects (all off by default)
-    [plant.table]   table/actuator effects: mode, bearing friction, extra delay (off)
+    [plant]       the simulated plant: the sim backend's settings, validated by
+                  nsbc_rt.drivers.sim.settings (nonlinear extras, noise, integration
+                  step; [plant.friction], [[plant.storey]], [plant.faults], [plant.table])
     [reference]   window, taper and padding of the reference record
     [metrics]     band of S_f
     [preflight]   minimum stability margins checked at arm and by stability --sweep
-    [driver]      the daemon's backend (default: [plant] backend); [driver.can] CAN settings
+    [driver]      the daemon's backend (default: sim); [driver.NAME] the settings of
+                  backend NAME, validated by that backend ([driver.can]: the CAN bus)
+    [safety]      the hard loop's supervisor limits
     [[simulate.case]]  controller/model pairs that `nsbc-rt simulate` runs
 """
 
@@ -31,31 +32,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from nsbc_rt.config.driver import CanConfig, DriverConfig, parse_driver
-from nsbc_rt.config.plant import (
-    FAULT_CHANNELS,
-    FAULT_TIME_BASES,
-    GRAVITY_MPS2,
-    FaultInjection,
-    FrictionConfig,
-    PlantConfig,
-    StoreySpring,
-    TableEffects,
-    parse_plant,
-)
+from nsbc_rt.config.constants import GRAVITY_MPS2
+from nsbc_rt.config.driver import SIM_BACKEND, DriverConfig, parse_driver
 from nsbc_rt.config.preflight import PREFLIGHT_PLANTS, PreflightConfig, parse_preflight
+from nsbc_rt.config.safety import SupervisorLimits, limits_from_mapping
 from nsbc_rt.config.section import Section, band
 from nsbc_rt.config.service import DaemonConfig, RealtimeConfig, parse_daemon, parse_realtime
 from nsbc_rt.errors import ConfigError
+from nsbc_rt.hardware.registry import SettingsContext, parse_settings
 
 __all__ = [
-    "FAULT_CHANNELS", "FAULT_TIME_BASES", "GRAVITY_MPS2", "CanConfig", "CaseConfig", "Config",
-    "ControllerConfig", "DaemonConfig", "DriverConfig", "FaultInjection", "FrictionConfig",
-    "MetricsConfig", "ModelSpec", "PREFLIGHT_PLANTS", "PhysicalModelSpec", "PlantConfig",
-    "PreflightConfig", "RealtimeConfig", "ReferenceConfig",
-    "Storey", "StoreySpring", "SystemParams", "TableEffects", "TransferFunctionModelSpec",
-    "load_config", "parse_config",
+    "CONTROLLER_MODES", "GRAVITY_MPS2", "OPEN_LOOP_MODE", "CaseConfig", "Config",
+    "ControllerConfig", "DaemonConfig", "DriverConfig", "MetricsConfig", "ModelSpec",
+    "PREFLIGHT_PLANTS", "PhysicalModelSpec", "PreflightConfig", "RealtimeConfig",
+    "ReferenceConfig", "Storey", "SupervisorLimits", "SystemParams",
+    "TransferFunctionModelSpec", "load_config", "parse_config",
 ]
+
+#: the controllers a run (``[[simulate.case]]``, ``load``, ``run``) may use: IBC (K_sigma = 0)
+#: and NSBC (eq 13-15)
+CONTROLLER_MODES = ("ibc", "nsbc")
+#: the identification mode: the drive is the reference displacement (never a case's)
+OPEN_LOOP_MODE = "open_loop"
 
 
 # --------------------------------------------------------------------------- dataclasses
@@ -190,16 +188,18 @@ class Config:
     system: SystemParams
     models: Mapping[str, ModelSpec]
     controller: ControllerConfig
-    plant: PlantConfig
+    #: ``[plant]``: the simulated table, the ``sim`` backend's settings
+    #: (:class:`nsbc_rt.drivers.sim.settings.PlantConfig`, defaults if the file has none)
+    plant: Any
     reference: ReferenceConfig
     metrics: MetricsConfig
     cases: tuple[CaseConfig, ...]
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
-    safety: Any = None
+    safety: SupervisorLimits = field(default_factory=SupervisorLimits)
     preflight: PreflightConfig = field(default_factory=PreflightConfig)
-    #: ``[driver]``: the daemon's backend; None: ``[plant] backend`` (the simulated plant)
-    driver: DriverConfig | None = None
+    #: ``[driver]``: the daemon's backend and every backend's settings
+    driver: DriverConfig = field(default_factory=DriverConfig)
 
     def model(self, name: str) -> ModelSpec:
         """The model called ``name``; a :class:`ConfigError` if there is none."""
@@ -210,9 +210,6 @@ class Config:
             raise ConfigError(
                 f"no model named {name!r} (models: {known})", file=self.path, key="models"
             ) from None
-
-
-CONTROLLER_MODES = ("ibc", "nsbc")
 
 
 def _storeys(section: Section) -> tuple[Storey, ...]:
@@ -346,7 +343,9 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
     )
     ctl.finish()
 
-    plant = parse_plant(top.sub("plant", {}), system, fs)
+    plant_table = top.raw("plant", {})
+    plant = parse_settings(SIM_BACKEND, plant_table, SettingsContext(
+        file=path, key="plant", sample_rate_hz=fs, system=system))
     reference = _reference(top.sub("reference", {}))
 
     met = top.sub("metrics", {})
@@ -355,11 +354,7 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
 
     realtime = parse_realtime(top.sub("realtime", {}))
     daemon = parse_daemon(top.sub("daemon", {}))
-    driver = parse_driver(top.sub("driver"), fs) if "driver" in data else None
-    top.used.add("driver")
-
-    from nsbc_rt.rt.supervisor import limits_from_mapping
-
+    driver = parse_driver(top.sub("driver", {}), fs, system, plant)
     safety = limits_from_mapping(top.raw("safety", {}), path, "safety")
     preflight = parse_preflight(top.sub("preflight", {}))
 

@@ -44,15 +44,15 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
-from nsbc_rt.config import Config
+from nsbc_rt.config import CONTROLLER_MODES, OPEN_LOOP_MODE, Config
 from nsbc_rt.control.models import LinearModel, build_model, check_invertible
 from nsbc_rt.errors import ModelError
 
 #: tolerance below which a delay in samples is treated as an integer
 DELAY_ROUND_TOL = 1e-9
 
-#: controller modes :func:`design_controller` accepts
-CONTROLLER_MODES = ("ibc", "nsbc", "open_loop")
+#: the modes :func:`design_controller` accepts: the run controllers and identification
+DESIGN_MODES = (*CONTROLLER_MODES, OPEN_LOOP_MODE)
 
 
 @dataclass(frozen=True)
@@ -288,8 +288,8 @@ def design_controller(model: LinearModel, sample_rate_hz: float, mode: str = "ns
     ModelError
         If the model cannot be inverted or the filter is impossible at this rate.
     """
-    if mode not in CONTROLLER_MODES:
-        raise ModelError(f"controller mode must be one of {', '.join(CONTROLLER_MODES)}, "
+    if mode not in DESIGN_MODES:
+        raise ModelError(f"controller mode must be one of {', '.join(DESIGN_MODES)}, "
                          f"not {mode!r}")
     check_invertible(model)
     nyquist = sample_rate_hz / 2.0
@@ -303,10 +303,10 @@ def design_controller(model: LinearModel, sample_rate_hz: float, mode: str = "ns
     # K_sigma = -F_sigma / G0a
     sigma_sos = _tustin_sos(zeros, poles, -gain, sample_rate_hz)
     sigma_pole_radius = float(np.max(np.abs(scipy.signal.sos2zpk(sigma_sos)[1])))
-    if mode in ("ibc", "open_loop"):
+    if mode in ("ibc", OPEN_LOOP_MODE):
         sigma_sos = sigma_sos.copy()
         sigma_sos[:, :3] = 0.0
-    if mode == "open_loop":  # u = r_disp: the feedforward is the identity on displacement
+    if mode == OPEN_LOOP_MODE:  # u = r_disp: the feedforward is the identity on displacement
         q2, q1, q0 = 0.0, 0.0, 1.0
         feedforward_sos = np.array([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
         error_feedback_gain = 0.0

@@ -18,8 +18,10 @@ crossing has an infinite margin).  The daemon refuses to arm NSBC with a model
 below the minimum (:func:`preflight_check`).
 
 FRF files are the ``frf.npz`` that ``nsbc-rt identify`` writes, read with
-:func:`nsbc_rt.sysid.frf.load_frf` (the one reader of that format; layout in
-:mod:`nsbc_rt.sysid.frf` and docs/IDENTIFICATION.md).
+:func:`nsbc_rt.control.frf.load_frf` (the one reader of that format; layout in
+:mod:`nsbc_rt.control.frf` and docs/IDENTIFICATION.md).  The sweep's figures are
+drawn by the caller (:mod:`nsbc_rt.plots`, for ``stability --sweep --plots``) from
+:meth:`SweepResult.highlights`.
 """
 
 from __future__ import annotations
@@ -34,9 +36,9 @@ from pathlib import Path
 import numpy as np
 
 from nsbc_rt.config import Config, PhysicalModelSpec
+from nsbc_rt.control.frf import Frf, FrfError, load_frf
 from nsbc_rt.control.stability import StabilityResult, analyse
 from nsbc_rt.errors import ModelError
-from nsbc_rt.sysid.frf import Frf, FrfError, load_frf
 
 #: base grid of the bare-table analysis in a sweep [Hz] (refined by ``analyse``)
 SWEEP_GRID_HZ = np.geomspace(1e-3, 1e3, 4001)
@@ -181,6 +183,15 @@ class SweepResult:
         passing = [p for p in self.points if p.passes]
         return min(passing, key=lambda p: p.factor) if passing else None
 
+    def highlights(self) -> list[StabilityResult]:
+        """The analyses worth a figure: the first and last factors and the recommended one,
+        in factor order."""
+        shown = {0, len(self.points) - 1}
+        best = self.recommended
+        if best is not None:
+            shown.add(self.points.index(best))
+        return [self.points[i].result for i in sorted(shown)]
+
     def summary(self) -> dict:
         """JSON-serialisable summary with every point and the recommendation."""
         best = self.recommended
@@ -311,12 +322,18 @@ def preflight_check(config: Config, model_name: str) -> PreflightVerdict:
 
 # --------------------------------------------------------------------------- CLI
 def run_sweep_command(config: Config, model_names: Sequence[str] | None, frf_path: str | None,
-                      scales: tuple[float, float, float] | None, plots_dir: str | None
-                      ) -> dict:
-    """``nsbc-rt stability --sweep``: the sweep's JSON summary (plots written if asked).
+                      scales: tuple[float, float, float] | None) -> SweepResult:
+    """``nsbc-rt stability --sweep``: the sweep the command line asks for.
 
     The model is the first of ``model_names`` or the config's first physical
-    model; ``frf_path`` overrides the ``[preflight]`` plant.
+    model; ``frf_path`` overrides the ``[preflight]`` plant; ``scales`` (first,
+    last, step) the ``[preflight]`` factors.
+
+    Raises
+    ------
+    ModelError
+        If more than one model is named, the config has no physical model, the
+        FRF cannot be read or a model cannot be analysed.
     """
     if model_names:
         if len(model_names) > 1:
@@ -331,21 +348,7 @@ def run_sweep_command(config: Config, model_names: Sequence[str] | None, frf_pat
     factors = None
     if scales is not None:
         factors = dataclasses.replace(config.preflight, sweep_scales=scales).scales()
-    result = sweep(config, name, factors, frf)
-    summary = result.summary()
-    if plots_dir:
-        from nsbc_rt.plots import plot_stability, plot_sweep_margins
-
-        out = Path(plots_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        shown = {0, len(result.points) - 1}
-        best = result.recommended
-        if best is not None:
-            shown.add(result.points.index(best))
-        curves = [result.points[i].result for i in sorted(shown)]
-        summary["plots"] = [str(plot_stability(curves, out / "sweep_nyquist.png")),
-                            str(plot_sweep_margins(result, out / "sweep_margins.png"))]
-    return summary
+    return sweep(config, name, factors, frf)
 
 
 def print_sweep(summary: dict, stream) -> None:

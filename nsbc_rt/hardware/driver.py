@@ -80,14 +80,16 @@ class CompiledIo:
     Attributes
     ----------
     advance
-        numba-compiled ``advance(buffer, record, sample, drive_m)``: what
+        A C-callable kernel (a numba ``cfunc`` of signature
+        :data:`nsbc_rt.rt.compiled_cycle.IO_SIGNATURE`: ``advance(buffer,
+        buffer_len, record, record_rows, record_cols, sample, drive_m)``): what
         ``write`` does for sample ``sample`` (hold u = ``drive_m`` [m], move on
         to the next sample, and store the sample in ``record`` if it has a row
         for it), after which ``measurement`` holds the next reading.
     buffer
-        float64 array that ``advance`` works on (the driver's own state).
+        float64 C-contiguous array that ``advance`` works on (the driver's own state).
     record
-        float64 2-D array of the driver's recording (zero rows: none).
+        float64 C-contiguous 2-D array of the driver's recording (zero rows: none).
     measurement
         float64[MEASUREMENT_SIZE]: what ``read`` returns (layout ``MEAS_*``).
     sample

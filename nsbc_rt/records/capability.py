@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from nsbc_rt.config.safety import SupervisorLimits
 from nsbc_rt.errors import RecordError
 
 
@@ -146,11 +147,7 @@ def _describe(check: Exceedance) -> str:
 
 def table_limits(config) -> TableLimits:
     """The :class:`TableLimits` of a loaded config (``[safety]`` and ``[system]``)."""
-    safety = config.safety
-    if safety is None:
-        from nsbc_rt.rt.supervisor import SupervisorLimits
-
-        safety = SupervisorLimits()
+    safety = config.safety if config.safety is not None else SupervisorLimits()
     accel, name = safety.drive_accel_mps2, "drive_accel_mps2"
     if safety.accel_range_mps2 < accel:
         accel, name = safety.accel_range_mps2, "accel_range_mps2"
@@ -171,11 +168,7 @@ def drive_limits(config) -> TableLimits:
     drive limits apply: stroke, velocity and ``drive_accel_mps2`` of the
     command; neither the accelerometers' range nor the actuator force.
     """
-    safety = config.safety
-    if safety is None:
-        from nsbc_rt.rt.supervisor import SupervisorLimits
-
-        safety = SupervisorLimits()
+    safety = config.safety if config.safety is not None else SupervisorLimits()
     return TableLimits(stroke_m=safety.drive_stroke_m, velocity_mps=safety.drive_velocity_mps,
                        accel_mps2=safety.drive_accel_mps2, accel_limit_name="drive_accel_mps2",
                        force_N=None, moving_mass_kg=None)

@@ -8,8 +8,8 @@ keep velocity and displacement table-sized: with the defaults, prepared by
 ``prepare_reference`` with the default ``ReferenceConfig``, PGV is 0.7-1.3 m/s
 and PGD 0.1-0.35 m over seeds 1-10 (JMA Kobe NS, first 30 s: 0.92 m/s, 0.22 m).
 Its spectrum is smooth and broad; the paper's IBC results depend on the real
-Kobe spectrum (see ``shared/design/NOTES.md``), so compare with the paper only
-on the real record.
+Kobe spectrum (docs/REPRODUCTION.md, "Where we differ, and why we think so"),
+so compare with the paper only on the real record.
 
 Filters (continuous time, discretised with the bilinear transform at the
 record's step)::

@@ -1,51 +1,53 @@
-"""The RUNNING cycle, and the wait before it, compiled: many samples per call.
+"""The executor's RUNNING cycle, and the wait before it, compiled: many samples per call.
 
 With a driver whose per-sample I/O is itself a compiled kernel (the simulated
-plant, :meth:`nsbc_rt.hardware.driver.Driver.compiled_io`), the hard loop can leave the
-interpreter for whole stretches of a run.  :func:`running_chunk` then does,
-for up to ``max_cycles`` samples, exactly what
-:meth:`~nsbc_rt.service.hardloop.HardLoop.run` and ``cycle`` do in Python for
-a RUNNING sample: sleep to the deadline (``clock_nanosleep`` TIMER_ABSTIME
-until ``spin_ns`` before it, then spin), read, controller step and supervisor
+plant, :meth:`nsbc_rt.hardware.driver.Driver.compiled_io`), the executor can
+leave the interpreter for whole stretches of a run.  :func:`running_chunk`
+does, for up to ``max_cycles`` samples, exactly what
+:meth:`~nsbc_rt.rt.executor.Executor.cycle` does in Python for a RUNNING
+sample, and the pacing around it: sleep to the deadline (``clock_nanosleep``
+TIMER_ABSTIME until ``spin_ns`` before it, then spin, as
+:meth:`~nsbc_rt.rt.loop.Pacer.wait`), read, controller step and supervisor
 (:func:`~nsbc_rt.rt.cycle.running_step`), write (the driver's kernel), push
-(:func:`~nsbc_rt.rt.cycle.finish_sample`) and close the cycle like
-:meth:`~nsbc_rt.rt.loop.Pacer.finish_cycle`.  No interpreter runs between
-the wake-up and the push, so the cycle costs what its arithmetic costs, also
-with the caches cold after a sleep (docs/BENCHMARKS.md (c), session 4).
+(:func:`~nsbc_rt.rt.cycle.finish_sample`), and close the cycle as
+:meth:`~nsbc_rt.rt.loop.Pacer.finish_cycle`.  No interpreter runs between the
+wake-up and the push, so the cycle costs what its arithmetic costs, also with
+the caches cold after a sleep (docs/BENCHMARKS.md (c)).
 
 It hands back to Python, before doing anything Python must do, when:
 
 * a command is pending (``CHUNK_COMMAND``): the current cycle has waited but
-  not started; Python runs it (``HardLoop.cycle``), command first;
+  not started; the executor runs it in Python, command first;
 * the step tripped a fault or played the last reference sample
-  (``CHUNK_TAIL``): Python finishes that cycle (ramp start, write, push);
-* ``max_cycles`` are done (``CHUNK_DONE``): Python checks signals, asks the
-  driver for its next budget (the sim plant refills its noise block there,
-  between samples) and goes on.
+  (``CHUNK_TAIL``): the executor finishes that cycle (ramp start, write, push);
+* ``max_cycles`` are done (``CHUNK_DONE``): the executor asks the driver for
+  its next budget (the sim plant refills its noise block there, between
+  samples) and goes on.
 
-The state that Python keeps in attributes travels in three small arrays, laid
-out by the ``P_*``, ``I_*`` and ``F_*`` constants, copied in and out once per
-call (:class:`~nsbc_rt.service.hardloop.HardLoop` does that).
+The executor's state that the chunk reads and updates travels in one record
+of :data:`CHUNK_DTYPE` (named fields: the pacer's, the run's, and the
+hand-back's), copied in and out once per call.
+
+The driver's kernel is a C-callable function of signature :data:`IO_SIGNATURE`
+(a numba ``cfunc``), called through its address: the chunk is compiled once
+for that signature, whatever the driver, and cached like every other kernel;
+a change to the driver's kernel never leaves a stale copy inside it.
 
 Real-time: no allocation, no exceptions, no I/O but the driver's kernel and
 the clock; the only system calls are ``clock_gettime`` and
 ``clock_nanosleep``.
-
-``running_chunk`` takes the driver's kernel as an argument, and numba does not
-cache a function specialised on another compiled function: each hard-loop
-process compiles it once in ``HardLoop.warm_up`` (about 2 s on this VM),
-before it reports ready.  The kernels it calls are cached as usual.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit, types
+from numba.extending import intrinsic
 
 from nsbc_rt.hardware.driver import MEAS_SAMPLE, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
-from nsbc_rt.rt.control_block import C_CMD_SEQ, C_MAX_CONSECUTIVE_OVERRUNS
 from nsbc_rt.rt.cycle import finish_sample, running_step
 from nsbc_rt.rt.ring import FIELD_INDEX
+from nsbc_rt.rt.states import State
 
 # libc's clock, called by symbol name (so the compiled code can be cached)
 _clock_gettime = types.ExternalFunction("clock_gettime",
@@ -56,24 +58,48 @@ _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
 _EINTR = 4
 
-#: pacer array (int64): the :class:`~nsbc_rt.rt.loop.Pacer`'s fields
-P_DEADLINE, P_PERIOD, P_SPIN, P_CYCLES, P_MISSED, P_OVERRUNS, P_CONSECUTIVE = range(7)
-PACER_SIZE = 7
-#: integer loop state (int64): reference sample k, reference length, driver sample,
-#: the command sequence number the loop has handled
-I_K, I_N_REFERENCE, I_DRIVER_SAMPLE, I_SEEN_SEQ = range(4)
-INT_STATE_SIZE = 4
-#: float loop state (float64): last reading's counter, last and previous drive [m]
-F_LAST_READING, F_LAST_DRIVE, F_PREV_DRIVE = range(3)
-FLOAT_STATE_SIZE = 3
-#: result array (float64) of a hand-back: latency [ns], start [ns], table accel
-#: [m/s^2], table disp [m], drive [m], flags
-R_LATENCY, R_START, R_TABLE_ACCEL, R_TABLE_DISP, R_DRIVE, R_FLAGS = range(6)
-RESULT_SIZE = 6
+#: the record the chunk works on (shape (1,) array of it): pacer, run, hand-back
+CHUNK_DTYPE = np.dtype([
+    # the pacer (nsbc_rt.rt.loop.Pacer's fields) [ns] and counts [-]
+    ("deadline_ns", np.int64), ("period_ns", np.int64), ("spin_ns", np.int64),
+    ("cycles", np.int64), ("missed", np.int64), ("overruns", np.int64),
+    ("consecutive_overruns", np.int64),
+    # the run: reference sample k, its length, the driver's sample, the command handled
+    ("k", np.int64), ("n_reference", np.int64), ("driver_sample", np.int64),
+    ("seen_seq", np.int64),
+    # the last reading's counter, the last and previous drive [m]
+    ("last_reading", np.float64), ("last_drive", np.float64), ("prev_drive", np.float64),
+    # hand-back: the current cycle's latency and start [ns]; for a tail, its
+    # measurement [m/s^2, m], drive [m] and flags
+    ("latency_ns", np.int64), ("start_ns", np.int64), ("table_accel", np.float64),
+    ("table_disp", np.float64), ("drive", np.float64), ("flags", np.int64),
+], align=True)
+
+#: the driver's compiled I/O: ``advance(buffer, buffer_len, record, record_rows,
+#: record_cols, sample, drive_m)`` over float64 C arrays (see
+#: :class:`nsbc_rt.hardware.driver.CompiledIo`)
+IO_SIGNATURE = types.void(types.voidptr, types.int64, types.voidptr, types.int64, types.int64,
+                          types.int64, types.float64)
 
 CHUNK_DONE, CHUNK_COMMAND, CHUNK_TAIL = 0, 1, 2
-_RUNNING = 3  # nsbc_rt.rt.states.State.RUNNING
+_RUNNING = int(State.RUNNING)
 _COMPUTE = FIELD_INDEX["compute_us"]
+
+
+@intrinsic
+def address_of(typingctx, array):
+    """The address of a C-contiguous array's first element, as ``void*`` (no copy)."""
+    def codegen(context, builder, signature, args):
+        view = context.make_array(signature.args[0])(context, builder, args[0])
+        return builder.bitcast(view.data, context.get_value_type(types.voidptr))
+    return types.voidptr(array), codegen
+
+
+def call_io(io, sample: int, drive_m: float) -> None:
+    """Call a driver's compiled I/O kernel from Python (tests; not real-time)."""
+    buffer, record = io.buffer, io.record
+    io.advance.ctypes(buffer.ctypes.data, buffer.shape[0], record.ctypes.data,
+                      record.shape[0], record.shape[1], int(sample), float(drive_m))
 
 
 @njit(cache=True, nogil=True)
@@ -96,45 +122,52 @@ def _sleep_until(timespec: np.ndarray, target_ns: int) -> None:
 
 
 @njit(cache=True, nogil=True)
-def running_chunk(max_cycles, paced, pacer, advance, io_buffer, io_record, measurement,
+def running_chunk(max_cycles, paced, loop, advance, io_buffer, io_record, measurement,
                   sos, zi, sections, gains, drive_history, history_pos, out,
-                  supervisor_state, limits, reference, int_state, float_state, row,
-                  ring_rows, ring_header, words, sample_rate_hz, result, timespec):
+                  supervisor_state, limits, reference, row, ring_rows, ring_header, words,
+                  sample_rate_hz, timespec):
     """Run up to ``max_cycles`` RUNNING samples; return (code, complete cycles).
 
     Real-time: see the module docstring.  ``code`` is ``CHUNK_DONE``,
-    ``CHUNK_COMMAND`` or ``CHUNK_TAIL``; on a hand-back ``result`` holds
-    the current cycle's latency and start time (and, for a tail, its
-    measurement, drive and flags), and the cycle is not counted as done.
+    ``CHUNK_COMMAND`` or ``CHUNK_TAIL``; on a hand-back the record holds the
+    current cycle's latency and start time (and, for a tail, its measurement,
+    drive and flags), and the cycle is not counted as done.
 
     Parameters
     ----------
     max_cycles
         Most samples to run [-].
     paced
-        False: do not sleep nor close cycles on the pacer (tests run a chunk as
-        fast as it goes, as they call ``HardLoop.cycle`` directly).
-    pacer, int_state, float_state
-        The loop's state (layouts ``P_*``, ``I_*``, ``F_*``), updated in place.
-    advance, io_buffer, measurement
-        The driver's kernel ``advance(io_buffer, sample, drive)``, its buffer
-        and its measurement array (``MEAS_*``), which ``advance`` refreshes.
+        False: do not sleep nor close cycles on the pacer (offline runs and
+        tests run a chunk as fast as it goes).
+    loop
+        The executor's state, a shape (1,) array of :data:`CHUNK_DTYPE`,
+        updated in place.
+    advance, io_buffer, io_record, measurement
+        The driver's kernel (:data:`IO_SIGNATURE`), its buffer and recording
+        (float64, C order), and its measurement array (``MEAS_*``), which
+        ``advance`` refreshes.
     sos ... limits
         The arrays of :func:`~nsbc_rt.rt.cycle.running_step`.
     reference
         float64[3, n] reference acceleration, velocity, displacement.
     row, ring_rows, ring_header, words, sample_rate_hz
         As for :func:`~nsbc_rt.rt.cycle.finish_sample`.
-    result
-        float64[RESULT_SIZE], filled on a hand-back.
     timespec
         int64[2] scratch for the clock calls.
     """
-    period = pacer[P_PERIOD]
-    spin = pacer[P_SPIN]
+    s = loop[0]
+    status = words[0]
+    buffer_address = address_of(io_buffer)
+    buffer_len = io_buffer.shape[0]
+    record_address = address_of(io_record)
+    record_rows = io_record.shape[0]
+    record_cols = io_record.shape[1]
+    period = s.period_ns
+    spin = s.spin_ns
     running = np.int64(_RUNNING)  # not a literal: finish_sample keeps its one signature
     for done in range(max_cycles):
-        deadline = pacer[P_DEADLINE]
+        deadline = s.deadline_ns
         now = monotonic_ns(timespec)
         latency = 0
         if paced:  # Pacer.wait
@@ -145,45 +178,45 @@ def running_chunk(max_cycles, paced, pacer, advance, io_buffer, io_record, measu
                 now = monotonic_ns(timespec)
             latency = now - deadline
             if latency > period // 2:
-                pacer[P_MISSED] += 1
+                s.missed += 1
         start = now
-        result[R_LATENCY] = latency
-        result[R_START] = start
-        if words[C_CMD_SEQ] != int_state[I_SEEN_SEQ]:
+        s.latency_ns = latency
+        s.start_ns = start
+        if status.cmd_seq != s.seen_seq:
             return CHUNK_COMMAND, done
         table_accel = measurement[MEAS_TABLE_ACCEL]
         table_disp = measurement[MEAS_TABLE_DISP]
         reading = measurement[MEAS_SAMPLE]
-        new_reading = reading != float_state[F_LAST_READING]
-        float_state[F_LAST_READING] = reading
-        k = int_state[I_K]
+        new_reading = reading != s.last_reading
+        s.last_reading = reading
+        k = s.k
         drive, flags = running_step(sos, zi, sections, gains, drive_history, history_pos, out,
                                     supervisor_state, limits, reference, k, table_accel,
-                                    table_disp, new_reading, pacer[P_CONSECUTIVE], row)
-        if flags != 0 or k + 1 >= int_state[I_N_REFERENCE]:
-            result[R_TABLE_ACCEL] = table_accel
-            result[R_TABLE_DISP] = table_disp
-            result[R_DRIVE] = drive
-            result[R_FLAGS] = flags
+                                    table_disp, new_reading, s.consecutive_overruns, row)
+        if flags != 0 or k + 1 >= s.n_reference:
+            s.table_accel = table_accel
+            s.table_disp = table_disp
+            s.drive = drive
+            s.flags = flags
             return CHUNK_TAIL, done
-        int_state[I_K] = k + 1
-        advance(io_buffer, io_record, int_state[I_DRIVER_SAMPLE], drive)  # driver.write
-        int_state[I_DRIVER_SAMPLE] += 1
-        float_state[F_PREV_DRIVE] = float_state[F_LAST_DRIVE]
-        float_state[F_LAST_DRIVE] = drive
+        s.k = k + 1
+        advance(buffer_address, buffer_len, record_address, record_rows, record_cols,
+                s.driver_sample, drive)  # driver.write
+        s.driver_sample += 1
+        s.prev_drive = s.last_drive
+        s.last_drive = drive
         finish_sample(ring_rows, ring_header, row, words, sample_rate_hz, running,
-                      table_accel, table_disp, drive, latency, pacer[P_OVERRUNS],
-                      pacer[P_MISSED], k + 1)
+                      table_accel, table_disp, drive, latency, s.overruns, s.missed, k + 1)
         now = monotonic_ns(timespec)
         row[_COMPUTE] = (now - start) * 1e-3
         if paced:  # Pacer.finish_cycle (unpaced, nobody keeps time)
-            pacer[P_CYCLES] += 1
-            pacer[P_DEADLINE] = deadline + period
+            s.cycles += 1
+            s.deadline_ns = deadline + period
             if now > deadline + period:
-                pacer[P_OVERRUNS] += 1
-                pacer[P_CONSECUTIVE] += 1
-                if pacer[P_CONSECUTIVE] > words[C_MAX_CONSECUTIVE_OVERRUNS]:
-                    words[C_MAX_CONSECUTIVE_OVERRUNS] = pacer[P_CONSECUTIVE]
+                s.overruns += 1
+                s.consecutive_overruns += 1
+                if s.consecutive_overruns > status.max_consecutive_overruns:
+                    status.max_consecutive_overruns = s.consecutive_overruns
             else:
-                pacer[P_CONSECUTIVE] = 0
+                s.consecutive_overruns = 0
     return CHUNK_DONE, max_cycles

@@ -1,11 +1,13 @@
 """The control block: the daemon's mailbox to the hard loop, and the loop's status.
 
-A small shared-memory file (``mmap``) with int64 words and two text areas.
-The daemon writes a command (code and an argument text, e.g. the path of a
-plan file) and then bumps ``cmd_seq``; the hard loop sees the new sequence
-number at the top of its next cycle (one integer compare per sample), acts,
-writes the result and the reason, and sets ``ack_seq``.  The loop also keeps
-its state, progress and counters here for the daemon and telemetry.
+A small shared-memory file (``mmap``): one record of named int64 fields
+(:data:`CONTROL_FIELDS`, numpy structured dtype :data:`CONTROL_DTYPE`, read by
+name in Python and in the compiled cycle) and two text areas.  The daemon
+writes a command (code and an argument text, e.g. the path of a plan file) and
+then bumps ``cmd_seq``; the hard loop sees the new sequence number at the top
+of its next cycle (one integer compare per sample), acts, writes the result and
+the reason, and sets ``ack_seq``.  The loop also keeps its state, progress and
+counters here for the daemon and telemetry.
 """
 
 from __future__ import annotations
@@ -20,22 +22,49 @@ import numpy as np
 from nsbc_rt.errors import NsbcError
 
 MAGIC = 0x4E5342434354524C  # "NSBCCTRL"
-VERSION = 1
-WORDS = 64
+VERSION = 2
+#: bytes reserved for the status record (room for 64 int64 fields)
+RECORD_BYTES = 512
 TEXT_BYTES = 4096
 
-# word indices
-(C_MAGIC, C_VERSION, C_CMD_SEQ, C_CMD_CODE, C_ACK_SEQ, C_ACK_OK, C_STATE, C_RUN_ID,
- C_SAMPLE, C_TOTAL, C_OVERRUNS, C_MISSED, C_FAULT_FLAGS, C_HEARTBEAT, C_LOOP_PID,
- C_TRIP_SAMPLE, C_RESYNCS, C_MAX_CONSECUTIVE_OVERRUNS) = range(18)
+#: the status record's fields, in memory order (all int64)
+CONTROL_FIELDS = (
+    "magic", "version",
+    "cmd_seq",          # sequence number of the newest command (daemon) [-]
+    "cmd_code",         # its Command code [-]
+    "ack_seq",          # the newest command the loop has answered [-]
+    "ack_ok",           # 1 if it was accepted [-]
+    "state",            # the loop's State code [-]
+    "run_id",           # the run being played (or last played) [-]
+    "sample",           # reference samples played in this run [-]
+    "total",            # reference samples loaded [-]
+    "overruns",         # overrun cycles in this run [-]
+    "missed",           # missed deadlines in this run [-]
+    "fault_flags",      # FAULT_* bits latched in this run [-]
+    "heartbeat",        # cycles since the loop started (advances every sample) [-]
+    "loop_pid",         # the hard loop's process id [-]
+    "trip_sample",      # ring sample count of the first trip [-]
+    "resyncs",          # re-anchorings of the pacing after a command [-]
+    "max_consecutive_overruns",  # the longest run of overruns seen [-]
+)
+#: the status record as a numpy structured dtype (int64 fields, padded to RECORD_BYTES)
+CONTROL_DTYPE = np.dtype({"names": list(CONTROL_FIELDS),
+                          "formats": [np.int64] * len(CONTROL_FIELDS),
+                          "offsets": [8 * i for i in range(len(CONTROL_FIELDS))],
+                          "itemsize": RECORD_BYTES}, align=True)
 
-_ARG = 8 * WORDS
+_ARG = RECORD_BYTES
 _REPLY = _ARG + TEXT_BYTES
 SIZE = _REPLY + TEXT_BYTES
 
 
 class CommandTimeoutError(NsbcError, TimeoutError):
     """The hard loop did not acknowledge a command in time."""
+
+
+def scratch_words() -> np.ndarray:
+    """A control record in ordinary memory (offline runs, warm-up, pre-warm): shape (1,)."""
+    return np.zeros(1, dtype=CONTROL_DTYPE)
 
 
 class ControlBlock:
@@ -47,6 +76,13 @@ class ControlBlock:
         File of the block (e.g. ``/dev/shm/nsbc-rig1-control``).
     create
         Create (daemon) or attach (hard loop, telemetry).
+
+    Attributes
+    ----------
+    words
+        The status record: a structured array of shape (1,) over the shared
+        memory (``words[0]["state"]``; the compiled cycle reads
+        ``words[0].heartbeat``).
     """
 
     def __init__(self, path: str | Path, *, create: bool = False):
@@ -61,14 +97,16 @@ class ControlBlock:
         finally:
             os.close(fd)
         self._closed = False
-        self.words = np.frombuffer(self._mmap, dtype=np.int64, count=WORDS)
+        self.words = np.frombuffer(self._mmap, dtype=CONTROL_DTYPE, count=1)
+        self._record = self.words[0]
         if create:
-            self.words[:] = 0
-            self.words[C_MAGIC] = MAGIC
-            self.words[C_VERSION] = VERSION
-        elif self.words[C_MAGIC] != MAGIC or self.words[C_VERSION] != VERSION:
+            self.words[0] = 0
+            self._record["magic"] = MAGIC
+            self._record["version"] = VERSION
+        elif self._record["magic"] != MAGIC or self._record["version"] != VERSION:
             self.close()
-            raise ValueError(f"{self.path} is not an nsbc-rt control block")
+            raise ValueError(f"{self.path} is not an nsbc-rt control block of version "
+                             f"{VERSION}")
 
     # ------------------------------------------------------------------ text areas
     def _write_text(self, offset: int, text: str) -> None:
@@ -82,6 +120,19 @@ class ControlBlock:
             errors="replace")
 
     # ------------------------------------------------------------------ daemon side
+    def post(self, code: int, argument: str = "") -> int:
+        """Post a command without waiting; return its sequence number.
+
+        The argument first, then the code, then the sequence number the loop
+        watches.  Not real-time.
+        """
+        self._write_text(_ARG, argument)
+        record = self._record
+        record["cmd_code"] = int(code)
+        seq = int(record["cmd_seq"]) + 1
+        record["cmd_seq"] = seq
+        return seq
+
     def send(self, code: int, argument: str = "", timeout_s: float = 5.0) -> tuple[bool, str]:
         """Post a command and wait for the loop's acknowledgement.
 
@@ -95,37 +146,39 @@ class ControlBlock:
         CommandTimeoutError
             If the loop does not acknowledge within ``timeout_s``.
         """
-        self._write_text(_ARG, argument)
-        self.words[C_CMD_CODE] = code
-        seq = int(self.words[C_CMD_SEQ]) + 1
-        self.words[C_CMD_SEQ] = seq
+        seq = self.post(code, argument)
         deadline = time.monotonic() + timeout_s
-        while int(self.words[C_ACK_SEQ]) != seq:
+        while int(self._record["ack_seq"]) != seq:
             if time.monotonic() > deadline:
                 raise CommandTimeoutError(f"the hard loop did not answer command {code} within "
-                                     f"{timeout_s} s (is it running?)")
+                                          f"{timeout_s} s (is it running?)")
             time.sleep(0.0005)
-        return bool(self.words[C_ACK_OK]), self._read_text(_REPLY)
+        return self.answer()
+
+    def answer(self) -> tuple[bool, str]:
+        """The loop's answer to the newest acknowledged command: ``(ok, reply)``."""
+        return bool(self._record["ack_ok"]), self._read_text(_REPLY)
 
     # ------------------------------------------------------------------ loop side
-    def pending(self, seen_seq: int) -> bool:
-        """True if a command newer than ``seen_seq`` waits.  Real-time: one compare."""
-        return self.words[C_CMD_SEQ] != seen_seq
-
     def take(self) -> tuple[int, int, str]:
         """Read the pending command: ``(seq, code, argument)`` (not per sample)."""
-        return int(self.words[C_CMD_SEQ]), int(self.words[C_CMD_CODE]), self._read_text(_ARG)
+        record = self._record
+        return int(record["cmd_seq"]), int(record["cmd_code"]), self._read_text(_ARG)
 
     def acknowledge(self, seq: int, ok: bool, reply: str) -> None:
         """Answer command ``seq`` (the reply text first, then the sequence number)."""
         self._write_text(_REPLY, reply)
-        self.words[C_ACK_OK] = 1 if ok else 0
-        self.words[C_ACK_SEQ] = seq
+        self._record["ack_ok"] = 1 if ok else 0
+        self._record["ack_seq"] = seq
 
     # ------------------------------------------------------------------ common
-    def get(self, index: int) -> int:
-        """One status word."""
-        return int(self.words[index])
+    def get(self, field: str) -> int:
+        """One status field (a name of :data:`CONTROL_FIELDS`)."""
+        return int(self._record[field])
+
+    def set(self, field: str, value: int) -> None:
+        """Set one status field."""
+        self._record[field] = int(value)
 
     def close(self) -> None:
         """Unmap (and unlink, for the creator).  Idempotent."""
@@ -133,6 +186,7 @@ class ControlBlock:
             return
         self._closed = True
         self.words = None
+        self._record = None
         try:
             self._mmap.close()
         except BufferError:

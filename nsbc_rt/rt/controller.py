@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 
 from nsbc_rt.control.design import ControllerDesign
+from nsbc_rt.rt.plan import validate_packed
 from nsbc_rt.rt.sos import sos_step, sos_step_reference
 
 # indices of the per-sample outputs
@@ -179,9 +180,17 @@ class NsbcController:
         self._step = nsbc_step if kernel == "numba" else nsbc_step_reference
 
     @classmethod
-    def from_packed(cls, packed: dict[str, np.ndarray], kernel: str = "numba"
-                    ) -> NsbcController:
-        """A controller from :func:`pack_design` arrays (e.g. loaded from a plan file)."""
+    def from_packed(cls, packed: dict[str, np.ndarray], kernel: str = "numba",
+                    source: str = "design") -> NsbcController:
+        """A controller from :func:`pack_design` arrays (e.g. loaded from a plan file).
+
+        Raises
+        ------
+        PlanError
+            If an array fails :func:`nsbc_rt.rt.plan.validate_packed` (named with
+            ``source``).
+        """
+        validate_packed(packed, source)
         return cls(None, kernel, packed=packed)
 
     def reset(self) -> None:

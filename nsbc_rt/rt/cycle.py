@@ -1,22 +1,18 @@
-"""The hard loop's per-sample work fused into two compiled calls.
+"""The executor's per-sample work as two compiled kernels around the driver's write.
 
-A RUNNING sample of :class:`~nsbc_rt.service.hardloop.HardLoop` used to be
-some thirty Python-level operations: the controller step, the supervisor, a
-dozen numpy scalar stores into the ring row, the ring push and four
-control-block words.  Each costs little hot, but after every sleep the
-interpreter runs with cold caches, and the many small calls are what made the
-cycle slow (docs/BENCHMARKS.md (c)).  Here they are two numba kernels around the
-driver's ``write``::
+A RUNNING sample of :class:`~nsbc_rt.rt.executor.Executor` is::
 
     drive, flags = running_step(...)   # controller step + supervisor + row fields
     driver.write(drive)
-    finish_sample(...)                 # common row fields + ring push + control words
+    finish_sample(...)                 # common row fields + ring push + status record
 
 Both are real-time: no allocation, no I/O, no exceptions.  Each has a
 plain-Python reference (same arithmetic, same order) that the tests compare
 with it.  The controller and the supervisor inside are the very kernels of
-:mod:`nsbc_rt.rt.controller` and :mod:`nsbc_rt.rt.supervisor`, so nothing is
-implemented twice.
+:mod:`nsbc_rt.rt.controller` and :mod:`nsbc_rt.rt.supervisor`, and the push is
+:func:`nsbc_rt.rt.ring.ring_push`.  Two kernels rather than thirty Python
+operations matter because after every sleep the interpreter runs with cold
+caches (docs/BENCHMARKS.md (c)).
 """
 
 from __future__ import annotations
@@ -24,7 +20,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from nsbc_rt.rt.control_block import C_HEARTBEAT, C_MISSED, C_OVERRUNS, C_SAMPLE
 from nsbc_rt.rt.controller import (
     OUT_MODEL_ACCEL,
     OUT_SIGMA,
@@ -34,7 +29,7 @@ from nsbc_rt.rt.controller import (
     nsbc_step,
     nsbc_step_reference,
 )
-from nsbc_rt.rt.ring import FIELD_INDEX, H_WRITE_COUNT
+from nsbc_rt.rt.ring import FIELD_INDEX, H_WRITE_COUNT, ring_push, ring_push_reference
 from nsbc_rt.rt.supervisor import supervise, supervise_reference
 
 # row fields (module constants: numba compiles them in)
@@ -126,11 +121,12 @@ def finish_sample(rows: np.ndarray, header: np.ndarray, row: np.ndarray, words: 
     Parameters
     ----------
     rows, header
-        The sample ring's rows and header (shared memory).
+        The sample ring's rows and header.
     row
         float64[N_FIELDS]: this sample's row, state-specific fields already set.
     words
-        int64 control-block words (shared memory).
+        The control block's status record, shape (1,)
+        (:data:`nsbc_rt.rt.control_block.CONTROL_DTYPE`).
     sample_rate_hz
         fs [Hz].
     state
@@ -158,14 +154,12 @@ def finish_sample(rows: np.ndarray, header: np.ndarray, row: np.ndarray, words: 
     row[_DRIVE] = drive
     row[_LATENCY] = latency_ns * 1e-3
     row[_OVERRUNS] = overruns
-    slot = count % rows.shape[0]
-    for i in range(row.shape[0]):
-        rows[slot, i] = row[i]
-    header[H_WRITE_COUNT] = count + 1
-    words[C_SAMPLE] = reference_sample
-    words[C_HEARTBEAT] += 1
-    words[C_OVERRUNS] = overruns
-    words[C_MISSED] = missed
+    ring_push(rows, header, row)
+    status = words[0]
+    status.sample = reference_sample
+    status.heartbeat += 1
+    status.overruns = overruns
+    status.missed = missed
     return count
 
 
@@ -203,10 +197,10 @@ def finish_sample_reference(rows: np.ndarray, header: np.ndarray, row: np.ndarra
                          (_DRIVE, drive), (_LATENCY, latency_ns * 1e-3),
                          (_OVERRUNS, overruns)):
         row[field] = value
-    rows[count % rows.shape[0], :] = row
-    header[H_WRITE_COUNT] = count + 1
-    words[C_SAMPLE] = reference_sample
-    words[C_HEARTBEAT] += 1
-    words[C_OVERRUNS] = overruns
-    words[C_MISSED] = missed
+    ring_push_reference(rows, header, row)
+    status = words[0]
+    status["sample"] = reference_sample
+    status["heartbeat"] += 1
+    status["overruns"] = overruns
+    status["missed"] = missed
     return count

@@ -8,8 +8,9 @@ them as dropped.  :class:`EventRing` carries rare, variable-size messages
 (state changes, faults) the same way.
 
 Both live in a file mapped with ``mmap`` (by default under ``/dev/shm``), so
-any process that knows the path can attach; the creator unlinks it.  Layout of
-a sample ring file::
+any process that knows the path can attach; the creator unlinks it.  With no
+path a ring lives in this process's memory only (offline runs of the
+executor).  Layout of a sample ring file::
 
     int64 header[16]:  MAGIC, VERSION, capacity, n_fields, write_count, run_id, ...
     float64 rows[capacity, n_fields]
@@ -63,7 +64,9 @@ F_SAMPLE = FIELD_INDEX["sample"]
 DEFAULT_DIR = Path("/dev/shm") if Path("/dev/shm").is_dir() else Path("/tmp")
 
 
-def _map(path: Path, size: int, create: bool) -> tuple[mmap.mmap, int]:
+def _map(path: Path | None, size: int, create: bool) -> tuple[mmap.mmap, int]:
+    if path is None:  # anonymous: this process only
+        return mmap.mmap(-1, size), size
     if create:
         fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_RDWR, 0o600)
         try:
@@ -86,8 +89,11 @@ class _MappedRing:
 
     magic = 0
 
-    def __init__(self, path: str | Path, capacity: int, width: int, dtype, create: bool):
-        self.path = Path(path)
+    def __init__(self, path: str | Path | None, capacity: int, width: int, dtype,
+                 create: bool):
+        if path is None and not create:
+            raise ValueError("a ring in this process's memory must be created, not attached")
+        self.path = None if path is None else Path(path)
         self.owner = create
         itemsize = np.dtype(dtype).itemsize
         size = 8 * HEADER_WORDS + capacity * width * itemsize
@@ -135,7 +141,7 @@ class _MappedRing:
             self._mmap.close()
         except BufferError:  # a caller still holds a view; the OS unmaps at exit
             pass
-        if self.owner:
+        if self.owner and self.path is not None:
             try:
                 self.path.unlink()
             except FileNotFoundError:
@@ -162,13 +168,21 @@ def ring_push(rows: np.ndarray, header: np.ndarray, row: np.ndarray) -> None:
     header[H_WRITE_COUNT] = count + 1
 
 
+def ring_push_reference(rows: np.ndarray, header: np.ndarray, row: np.ndarray) -> None:
+    """Plain-Python reference of :func:`ring_push`."""
+    count = int(header[H_WRITE_COUNT])
+    rows[count % rows.shape[0], :] = row
+    header[H_WRITE_COUNT] = count + 1
+
+
 class SampleRing(_MappedRing):
     """Ring of per-sample rows (:data:`SAMPLE_FIELDS`) in shared memory.
 
     Parameters
     ----------
     path
-        File of the ring (e.g. ``/dev/shm/nsbc-rig1-samples``).
+        File of the ring (e.g. ``/dev/shm/nsbc-rig1-samples``); None: in this
+        process's memory only (``create`` must be True).
     capacity
         Rows held [samples]; choose several seconds of samples.
     create
@@ -178,7 +192,7 @@ class SampleRing(_MappedRing):
 
     magic = MAGIC_SAMPLES
 
-    def __init__(self, path: str | Path, capacity: int = 0, *, create: bool = False):
+    def __init__(self, path: str | Path | None, capacity: int = 0, *, create: bool = False):
         if create and capacity < 2:
             raise ValueError("a ring needs a capacity of at least 2 rows")
         super().__init__(path, capacity, N_FIELDS, np.float64, create)
@@ -229,7 +243,7 @@ class EventRing(_MappedRing):
 
     magic = MAGIC_EVENTS
 
-    def __init__(self, path: str | Path, capacity: int = 0, slot_bytes: int = 1024, *,
+    def __init__(self, path: str | Path | None, capacity: int = 0, slot_bytes: int = 1024, *,
                  create: bool = False):
         super().__init__(path, capacity, slot_bytes, np.uint8, create)
 

@@ -75,8 +75,11 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from nsbc_rt.config.safety import (  # noqa: F401 - re-exported with the supervisor's names
+    SupervisorLimits,
+    limits_from_mapping,
+)
 from nsbc_rt.rt.limits import (  # noqa: F401 - re-exported: the supervisor's public names
-    _INTEGER_KEYS,
     FAULT_DIVERGENCE,
     FAULT_DRIVE_ACCEL,
     FAULT_DRIVE_MASK,
@@ -132,9 +135,8 @@ from nsbc_rt.rt.limits import (  # noqa: F401 - re-exported: the supervisor's pu
     S_WIN_SUM,
     STATE_SIZE,
     TRIP_FIELDS,
-    SupervisorLimits,
     describe_flags,
-    limits_from_mapping,
+    limits_array,
 )
 
 
@@ -153,7 +155,7 @@ def supervise(state: np.ndarray, limits: np.ndarray, table_accel: float, table_d
         float64[STATE_SIZE] (layout ``S_*``): zeros after a reset, except
         ``S_TRIP_SAMPLE = -1``.
     limits
-        float64[LIMITS_SIZE] from :meth:`SupervisorLimits.as_array`.
+        float64[LIMITS_SIZE] from :func:`~nsbc_rt.rt.limits.limits_array`.
     table_accel, table_disp
         Sensor readings of this sample [m/s^2, m].
     drive
@@ -379,7 +381,8 @@ class Supervisor:
     Parameters
     ----------
     limits
-        Validated limits (see :func:`limits_from_mapping`); ``None``: the defaults.
+        Validated ``[safety]`` limits (see
+        :func:`~nsbc_rt.config.safety.limits_from_mapping`); ``None``: the defaults.
     sample_rate_hz
         Loop rate fs [Hz].
     kernel
@@ -395,7 +398,7 @@ class Supervisor:
             raise ValueError(f"kernel must be 'numba' or 'python', not {kernel!r}")
         self.limits = limits if limits is not None else SupervisorLimits()
         self.sample_rate_hz = float(sample_rate_hz)
-        self.limits_array = self.limits.as_array(self.sample_rate_hz)
+        self.limits_array = limits_array(self.limits, self.sample_rate_hz)
         self.state = np.zeros(STATE_SIZE)
         self.kernel = kernel
         self._check = supervise if kernel == "numba" else supervise_reference

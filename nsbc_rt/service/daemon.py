@@ -28,16 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
-from nsbc_rt.config import Config, load_config
-from nsbc_rt.control.design import CONTROLLER_MODES, design_from_config
+from nsbc_rt.config import OPEN_LOOP_MODE, Config, load_config
+from nsbc_rt.control.design import DESIGN_MODES, design_from_config
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.records.capability import check_capability, drive_limits, table_limits
 from nsbc_rt.rt import control_block as cb
 from nsbc_rt.rt.controller import pack_design
+from nsbc_rt.rt.plan import save_plan
 from nsbc_rt.rt.ring import EventRing, SampleRing
 from nsbc_rt.rt.states import Command, State
 from nsbc_rt.rt.supervisor import describe_flags
 from nsbc_rt.service.systemd import notify
+from nsbc_rt.service.telemetry import band_arg
 from nsbc_rt.service.zenoh_session import close_session
 
 COMMANDS = ("load", "arm", "disarm", "unload", "start", "stop", "abort", "clear", "status")
@@ -135,7 +137,11 @@ class Daemon:
         self.stopping = threading.Event()
 
     # ------------------------------------------------------------------ processes
-    def _spawn(self, name: str) -> subprocess.Popen:
+    def child_command(self, name: str) -> list[str]:
+        """The command line of child process ``name`` (hardloop, telemetry or logger).
+
+        The telemetry process computes S_f in the config's ``[metrics] band_hz``.
+        """
         python = sys.executable
         common = ["--samples", str(self.paths.samples), "--events", str(self.paths.events)]
         if name == "hardloop":
@@ -143,11 +149,15 @@ class Daemon:
                     *common, "--control", str(self.paths.control)]
         elif name == "telemetry":
             args = [python, "-m", "nsbc_rt.service.telemetry", *common, "--rig", self.rig,
-                    "--control", str(self.paths.control), "--zenoh", self._zenoh_client_arg()]
+                    "--control", str(self.paths.control), "--zenoh", self._zenoh_client_arg(),
+                    "--band", band_arg(self.config.metrics.band_hz)]
         else:
             args = [python, "-m", "nsbc_rt.service.mcap_log", *common, "--out",
                     str(self.run_dir)]
-        proc = subprocess.Popen(args, stdin=subprocess.DEVNULL)
+        return args
+
+    def _spawn(self, name: str) -> subprocess.Popen:
+        proc = subprocess.Popen(self.child_command(name), stdin=subprocess.DEVNULL)
         self.children[name] = proc
         return proc
 
@@ -191,7 +201,7 @@ class Daemon:
             if self.children["hardloop"].poll() is not None:
                 raise NsbcError("the hard loop exited during start-up "
                                 f"(code {self.children['hardloop'].returncode})")
-            if self.control.get(cb.C_HEARTBEAT) > 10:
+            if self.control.get("heartbeat") > 10:
                 return
             time.sleep(0.05)
         raise NsbcError(f"the hard loop did not start within {timeout_s} s")
@@ -213,7 +223,7 @@ class Daemon:
                     print(f"nsbc-rt daemon: {name} exited (code {proc.returncode}); "
                           f"restart {self.restarts[name]}", file=sys.stderr)
                     self._spawn(name)
-            beat = self.control.get(cb.C_HEARTBEAT)
+            beat = self.control.get("heartbeat")
             if watchdog and beat != last_beat:  # the loop itself proves it is alive
                 notify("WATCHDOG=1")
             last_beat = beat
@@ -260,7 +270,7 @@ class Daemon:
             reply = {"ok": False, "error": str(exc)}
         except Exception as exc:  # a bad payload must never crash the daemon
             reply = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}
-        reply["state"] = State(self.control.get(cb.C_STATE)).name
+        reply["state"] = State(self.control.get("state")).name
         query.reply(query.key_expr, json.dumps(reply).encode())
 
     def _send(self, command: Command, argument: str = "") -> str:
@@ -305,13 +315,13 @@ class Daemon:
         arrays, metadata = decode_load_payload(payload, self.config.sample_rate_hz)
         config = self.config
         mode, model = metadata["controller"], metadata["model"]
-        if mode not in CONTROLLER_MODES:  # "open_loop": identification (nsbc-rt identify)
-            raise PayloadError(f"controller must be one of {', '.join(CONTROLLER_MODES)}, "
+        if mode not in DESIGN_MODES:  # OPEN_LOOP_MODE: identification (nsbc-rt identify)
+            raise PayloadError(f"controller must be one of {', '.join(DESIGN_MODES)}, "
                                f"not {mode!r}")
         design = design_from_config(config, mode, model)  # ConfigError/ModelError: refused
         # the same check as load/simulate/run/record inspect (records/capability.py); open
         # loop, the reference is the drive itself and only the drive limits apply
-        limits = drive_limits(config) if mode == "open_loop" else table_limits(config)
+        limits = drive_limits(config) if mode == OPEN_LOOP_MODE else table_limits(config)
         capability = check_capability(arrays["reference_accel"], arrays["reference_vel"],
                                       arrays["reference_disp"], limits,
                                       float(metadata.get("scale", 1.0)))
@@ -322,7 +332,8 @@ class Daemon:
         plan = run_dir / f"run-{run_id}.plan.npz"
         manifest_path = run_dir / f"run-{run_id}.manifest.json"
         packed = pack_design(design)
-        np.savez(plan, **packed, **arrays)
+        save_plan(plan, packed, arrays["reference_accel"], arrays["reference_vel"],
+                  arrays["reference_disp"])
         manifest = {
             "version": 1,
             "rig": self.rig,
@@ -364,19 +375,19 @@ class Daemon:
     def status(self) -> dict:
         """State, progress and counters of the hard loop."""
         words = self.control
-        total = words.get(cb.C_TOTAL)
-        flags = words.get(cb.C_FAULT_FLAGS)
+        total = words.get("total")
+        flags = words.get("fault_flags")
         return {
             "rig": self.rig,
-            "run_id": words.get(cb.C_RUN_ID),
-            "sample": words.get(cb.C_SAMPLE),
+            "run_id": words.get("run_id"),
+            "sample": words.get("sample"),
             "samples_total": total,
-            "progress": words.get(cb.C_SAMPLE) / total if total else 0.0,
-            "overruns": words.get(cb.C_OVERRUNS),
-            "missed_deadlines": words.get(cb.C_MISSED),
+            "progress": words.get("sample") / total if total else 0.0,
+            "overruns": words.get("overruns"),
+            "missed_deadlines": words.get("missed"),
             "fault_flags": flags,
             "faults": describe_flags(flags),
-            "heartbeat": words.get(cb.C_HEARTBEAT),
+            "heartbeat": words.get("heartbeat"),
             "run_dir": str(self.run_dir),
             "last_run": self.last_run,
             "restarts": dict(self.restarts),

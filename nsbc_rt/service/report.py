@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nsbc_rt.config import parse_config
+from nsbc_rt.config import MetricsConfig, parse_config
 from nsbc_rt.errors import NsbcError
 from nsbc_rt.metrics import fourier_similarity, time_similarity
 from nsbc_rt.rt.states import State
@@ -61,7 +61,9 @@ def report_run(paths: list[Path], plots_dir: str | Path | None = None) -> dict:
     The metrics (eq 25) compare the reference with the measured table
     acceleration over the samples the run spent RUNNING (the reference's
     length; up to the first non-finite reading, if a sensor fault ended the
-    run with one), in the band the run's own config gives.
+    run with one), in the ``[metrics] band_hz`` of the run's own config (the
+    config the log holds; the :class:`~nsbc_rt.config.MetricsConfig` default
+    for a log without one).
 
     Raises
     ------
@@ -76,7 +78,7 @@ def report_run(paths: list[Path], plots_dir: str | Path | None = None) -> dict:
         raise RunLogError(f"cannot read {paths[0]}: {exc}") from exc
     manifest = run["manifest"] or {}
     fs = float(run["sample_rate_hz"])
-    band = (0.1, 20.0)
+    band = MetricsConfig().band_hz
     if manifest.get("config_toml"):
         config = parse_config(tomllib.loads(manifest["config_toml"]),
                               manifest.get("config_path", "<log>"))
@@ -116,5 +118,7 @@ def report_run(paths: list[Path], plots_dir: str | Path | None = None) -> dict:
     if plots_dir is not None:
         from nsbc_rt.plots import plot_log
 
-        summary["plots"] = [str(p) for p in plot_log(run, Path(plots_dir))]
+        summary["plots"] = [str(p) for p in plot_log(
+            run, Path(plots_dir), band_hz=band, S_t=summary["S_t"], S_f=summary["S_f"],
+            metric_samples=table.size)]
     return summary

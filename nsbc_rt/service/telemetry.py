@@ -13,11 +13,14 @@ and ``table_accel`` of the samples in state RUNNING since the run began.  S_f
 is recomputed on all of them at most once per second, and less often when one
 computation takes more than 5 % of that interval (long runs); ``S_f_samples``
 in the status says how many samples the published S_f covers.  A final S_f is
-computed when the run leaves RUNNING.  Both use :mod:`nsbc_rt.metrics`.
+computed when the run leaves RUNNING.  Both use :mod:`nsbc_rt.metrics`; S_f
+covers the band of ``--band``, which the daemon sets to its config's
+``[metrics] band_hz`` (the :class:`~nsbc_rt.config.MetricsConfig` default
+without the option).
 
 Run it as ``python -m nsbc_rt.service.telemetry --samples PATH --events PATH
---rig NAME --zenoh FILE_OR_PORT`` (the daemon does); SIGTERM or SIGINT stops
-it cleanly.  Nothing here runs in the real-time loop.
+--rig NAME --zenoh FILE_OR_PORT --band LOW,HIGH`` (the daemon does); SIGTERM or
+SIGINT stops it cleanly.  Nothing here runs in the real-time loop.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from nsbc_rt.config import MetricsConfig
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.metrics import fourier_similarity
 from nsbc_rt.rt import control_block as cb
@@ -58,6 +62,8 @@ SF_PERIOD_S = 1.0       #: shortest interval between S_f recomputations [s]
 SF_MAX_DUTY = 0.05      #: S_f may use at most this fraction of the time
 SF_MAX_SAMPLES = 1 << 22  #: S_f covers at most this many samples of a run [-]
 MAX_BATCH_ROWS = 2000   #: a batch never holds more rows (catch-up after a stall) [-]
+#: S_f band without ``--band``: the config's default ``[metrics] band_hz`` [Hz]
+DEFAULT_BAND_HZ = MetricsConfig().band_hz
 
 _F_SAMPLE, _F_TIME, _F_STATE = (FIELD_INDEX[k] for k in ("sample", "time_s", "state"))
 _F_REF, _F_TABLE = FIELD_INDEX["reference_accel"], FIELD_INDEX["table_accel"]
@@ -97,14 +103,14 @@ class RunStats:
     Parameters
     ----------
     band_hz
-        Band of S_f [Hz].
+        Band of S_f [Hz], the config's ``[metrics] band_hz``.
     window_s
         Length of the recent window of the latency and compute-time percentiles [s].
     metric_states
         State codes whose samples count for S_t and S_f (default RUNNING).
     """
 
-    def __init__(self, band_hz: tuple[float, float] = (0.1, 20.0), window_s: float = 2.0,
+    def __init__(self, band_hz: tuple[float, float] = DEFAULT_BAND_HZ, window_s: float = 2.0,
                  metric_states: Sequence[int] = (int(State.RUNNING),)):
         self.band_hz = band_hz
         self.window_s = window_s
@@ -202,7 +208,7 @@ class TelemetryPublisher:
 
     def __init__(self, session: zenoh.Session, rig: str, samples: SampleRing,
                  events: EventRing | None = None, control: cb.ControlBlock | None = None, *,
-                 start: str = "oldest", band_hz: tuple[float, float] = (0.1, 20.0),
+                 start: str = "oldest", band_hz: tuple[float, float] = DEFAULT_BAND_HZ,
                  window_s: float = 2.0):
         if start not in ("oldest", "latest"):
             raise ConfigError(f"start must be 'oldest' or 'latest', not {start!r}")
@@ -304,10 +310,10 @@ class TelemetryPublisher:
         state = _num(last[_F_STATE], int)
         done, total, missed = stats.metric_samples, self.total_planned, None
         if self.control is not None:
-            state = self.control.get(cb.C_STATE)
-            missed = self.control.get(cb.C_MISSED)
-            if self.control.get(cb.C_TOTAL) > 0:
-                done, total = self.control.get(cb.C_SAMPLE), self.control.get(cb.C_TOTAL)
+            state = self.control.get("state")
+            missed = self.control.get("missed")
+            if self.control.get("total") > 0:
+                done, total = self.control.get("sample"), self.control.get("total")
         try:
             state_name = State(state).name if state is not None else None
         except ValueError:
@@ -381,7 +387,7 @@ def _as_zenoh_config(config: zenoh.Config | str | Path | int, allow_remote: bool
 def run_telemetry(ring_path: str | Path, events_path: str | Path | None, rig: str,
                   zenoh_config: zenoh.Config | str | Path | int, stop_event: Any = None, *,
                   control_path: str | Path | None = None, start: str = "oldest",
-                  band_hz: tuple[float, float] = (0.1, 20.0), window_s: float = 2.0,
+                  band_hz: tuple[float, float] = DEFAULT_BAND_HZ, window_s: float = 2.0,
                   allow_remote: bool = False) -> dict:
     """Publish the rings of ``rig`` until ``stop_event`` is set; return the final status.
 
@@ -452,12 +458,22 @@ def run_telemetry(ring_path: str | Path, events_path: str | Path | None, rig: st
 
 
 def _band(text: str) -> tuple[float, float]:
-    low, _, high = text.partition(",")
-    return float(low), float(high)
+    try:
+        low, high = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--band must be LOW,HIGH in Hz, not {text!r}") from None
+    if not 0.0 <= low < high:
+        raise argparse.ArgumentTypeError(f"--band needs 0 <= LOW < HIGH, not {text!r}")
+    return low, high
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point: ``python -m nsbc_rt.service.telemetry --samples PATH --rig NAME ...``."""
+def band_arg(band_hz: tuple[float, float]) -> str:
+    """``band_hz`` as the text of ``--band`` (exact: ``repr`` of each float) [Hz]."""
+    return f"{float(band_hz[0])!r},{float(band_hz[1])!r}"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m nsbc_rt.service.telemetry``."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", required=True, help="sample ring file")
     parser.add_argument("--events", help="event ring file")
@@ -468,10 +484,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--allow-remote", action="store_true",
                         help="accept a Zenoh config that reaches beyond 127.0.0.1")
     parser.add_argument("--start", choices=("oldest", "latest"), default="oldest")
-    parser.add_argument("--band", type=_band, default=(0.1, 20.0), help="S_f band LOW,HIGH [Hz]")
+    parser.add_argument("--band", type=_band, default=DEFAULT_BAND_HZ,
+                        help="S_f band LOW,HIGH [Hz] (default: the [metrics] default, "
+                             f"{band_arg(DEFAULT_BAND_HZ)})")
     parser.add_argument("--window-s", type=float, default=2.0,
                         help="window of the latency percentiles [s]")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: ``python -m nsbc_rt.service.telemetry --samples PATH --rig NAME ...``."""
+    args = build_parser().parse_args(argv)
     stop = threading.Event()
 
     def on_signal(signum, frame) -> None:

@@ -1,4 +1,4 @@
-"""System identification of the table in its stick state (issue 6, item 1).
+"""System identification of the table in its stick state (paper Section 4.1).
 
 Design time only: nothing here runs per sample.  The workflow of
 ``nsbc-rt identify``:

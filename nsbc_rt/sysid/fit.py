@@ -39,9 +39,9 @@ import scipy.optimize
 import scipy.signal
 
 from nsbc_rt.config import Storey, SystemParams
+from nsbc_rt.control.frf import Frf
 from nsbc_rt.control.models import stick_state_g0d
 from nsbc_rt.errors import NsbcError
-from nsbc_rt.sysid.frf import Frf
 
 #: coherence is clipped to [COHERENCE_FLOOR, 1 - COHERENCE_FLOOR] in the weights
 COHERENCE_FLOOR = 1e-9

@@ -2,7 +2,7 @@
 
 :func:`identify` runs the whole test; :func:`write_outputs` writes
 
-* ``frf.npz``: the measured FRF (:mod:`nsbc_rt.sysid.frf`);
+* ``frf.npz``: the measured FRF (:mod:`nsbc_rt.control.frf`);
 * ``model.toml``: ``[models.NAME]`` (the rational fit) and
   ``[models.NAME_physical]`` (G0d of the fitted physical parameters), both
   ``kind = "transfer_function"``, with the fitted parameters in comments and
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,7 +30,8 @@ import numpy as np
 import scipy.signal
 
 from nsbc_rt.config import GRAVITY_MPS2, Config, SystemParams
-from nsbc_rt.sysid.acquire import Acquisition, acquire_in_process, acquire_through_daemon
+from nsbc_rt.control.frf import Frf, save_frf
+from nsbc_rt.sysid.acquire import Acquisition, acquire_in_process
 from nsbc_rt.sysid.excitation import Excitation, ExcitationError, band_limited_random
 from nsbc_rt.sysid.fit import (
     PhysicalFit,
@@ -42,7 +44,7 @@ from nsbc_rt.sysid.fit import (
     sampled_frf,
     system_values,
 )
-from nsbc_rt.sysid.frf import Frf, estimate_frf, save_frf
+from nsbc_rt.sysid.frf import estimate_frf
 
 #: coherence above which an FRF point counts as "good" in the summary
 GOOD_COHERENCE = 0.9
@@ -291,29 +293,29 @@ def make_excitation(config: Config, options: IdentifyOptions) -> Excitation:
     return excitation
 
 
-def identify(config: Config, options: IdentifyOptions, *, daemon: bool = False,
-             wait_s: float = 0.0, kernel: str = "numba", progress=None) -> IdentifyResult:
-    """Run the identification test of ``options`` on ``config``'s driver.
+def identify(config: Config, options: IdentifyOptions, *,
+             acquire: Callable[..., Acquisition] | None = None,
+             kernel: str = "numba") -> IdentifyResult:
+    """Run the identification test of ``options`` on ``config``'s table.
 
     Parameters
     ----------
-    daemon
-        Play it through the running daemon (real time) instead of in process.
-    wait_s
-        How long to wait for the daemon to come up [s].
+    acquire
+        ``acquire(config, excitation, model=...)`` plays the excitation and
+        returns the :class:`~nsbc_rt.sysid.acquire.Acquisition`; None: in this
+        process on the simulated plant (:func:`~nsbc_rt.sysid.acquire.acquire_in_process`).
+        ``nsbc-rt identify --daemon`` passes
+        :func:`nsbc_rt.service.identification.acquire_through_daemon`.
     kernel
         ``"numba"`` or ``"python"`` (in process only).
-    progress
-        ``progress(done, total)`` while a daemon run plays.
     """
     started = time.monotonic()
     excitation = make_excitation(config, options)
-    if daemon:
-        acquisition = acquire_through_daemon(config, excitation, model=options.model,
-                                             wait_s=wait_s, progress=progress)
-    else:
+    if acquire is None:
         acquisition = acquire_in_process(config, excitation, model=options.model,
                                          kernel=kernel)
+    else:
+        acquisition = acquire(config, excitation, model=options.model)
     result = analyse(config, options, excitation, acquisition)
     result.elapsed_s = time.monotonic() - started
     return result
@@ -333,7 +335,7 @@ def model_toml(result: IdentifyResult) -> str:
     lines = [
         f"# nsbc-rt identify, {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}",
         f"# config {result.config.path}; {result.acquisition.source} run on driver "
-        f"{result.config.plant.backend!r}",
+        f"{result.acquisition.info.get('driver', result.config.driver.backend)!r}",
         f"# excitation: band-limited random {opts.band_hz[0]:g}-{opts.band_hz[1]:g} Hz, "
         f"{opts.amplitude_mm:g} mm peak ({1e3 * result.excitation.rms_m:.3g} mm rms), "
         f"{opts.duration_s:g} s, seed {opts.seed}",

@@ -14,7 +14,7 @@ matplotlib.use("Agg")  # no display, ever: files only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nsbc_rt.sysid.frf import Frf  # noqa: E402
+from nsbc_rt.control.frf import Frf  # noqa: E402
 
 DPI = 120
 

@@ -90,9 +90,15 @@ def run(args: argparse.Namespace) -> int:
         def progress(done: int, total: int) -> None:
             bar.total = total
             bar.update(done - bar.n)
+    acquire = None
+    if args.daemon:
+        from functools import partial
+
+        from nsbc_rt.service.identification import acquire_through_daemon
+
+        acquire = partial(acquire_through_daemon, wait_s=args.wait, progress=progress)
     try:
-        result = identify(config, options, daemon=args.daemon, wait_s=args.wait,
-                          kernel=args.kernel, progress=progress)
+        result = identify(config, options, acquire=acquire, kernel=args.kernel)
     finally:
         if bar is not None:
             bar.close()

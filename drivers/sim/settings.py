@@ -1,21 +1,28 @@
-"""``[plant]``: the simulated plant, its friction, storey springs and injected faults.
+"""The ``sim`` backend's settings: ``[plant]``, the simulated table.
 
-Not real-time: validated once into frozen dataclasses.
+The simulated plant is always the ``sim`` backend; its table is ``[plant]`` (with
+``[plant.friction]``, ``[[plant.storey]]``, ``[plant.faults]`` and
+``[plant.table]``), which the config loader hands to :func:`parse_settings`
+through :func:`nsbc_rt.hardware.registry.parse_settings` for every config (the
+offline simulation, the identification and ``nsbc-rt plant`` use it, whichever
+backend the daemon drives).  A light module: no numba, nothing of the
+simulator; imported by the config loader for every command.  Not real-time:
+validated once into frozen dataclasses.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Any
 
+from nsbc_rt.config.constants import GRAVITY_MPS2
 from nsbc_rt.config.section import Section
 
-if TYPE_CHECKING:
-    from nsbc_rt.config import SystemParams
-
-#: standard gravity [m/s^2]
-GRAVITY_MPS2 = 9.80665
+__all__ = ["FAULT_CHANNELS", "FAULT_TIME_BASES", "SPRING_KINDS", "FaultInjection",
+           "FrictionConfig", "PlantConfig", "StoreySpring", "TableEffects", "parse_faults",
+           "parse_plant", "parse_settings", "parse_table"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,8 @@ class StoreySpring:
     stiffness_ratios: tuple[float, float] = (1.0, 1.0)
 
 
+#: restoring force laws of a storey (``[[plant.storey]] spring``)
+SPRING_KINDS = ("linear", "trilinear")
 #: channels a sensor fault can act on (``[plant.faults] *_channel``)
 FAULT_CHANNELS = ("both", "accel", "disp")
 #: what the times of ``[plant.faults]`` count from
@@ -161,12 +170,10 @@ class TableEffects:
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """The simulated plant: what the sim backend adds to :class:`SystemParams`.
+    """The simulated plant: what the ``sim`` backend adds to ``[system]``.
 
     Attributes
     ----------
-    backend
-        Driver backend name (``"sim"``).
     substep_s
         Largest fixed integration step [s] (RK4).
     stroke_m
@@ -178,14 +185,13 @@ class PlantConfig:
     friction
         Sliding interface.
     springs
-        One per storey of :class:`SystemParams`, bottom up.
+        One per storey of ``[system]``, bottom up.
     faults
         Sensor faults to inject (``[plant.faults]``); none by default.
     table
         Table/actuator effects (``[plant.table]``); none by default.
     """
 
-    backend: str = "sim"
     substep_s: float = 5e-5
     stroke_m: float = 0.5
     accel_noise_rms_mps2: float = 0.02
@@ -200,28 +206,34 @@ class PlantConfig:
 def parse_faults(section: Section) -> FaultInjection:
     """``[plant.faults]``: every key optional; a detail of a fault that is not
     scheduled (no ``*_at_s``) is an error, so a misspelt start cannot pass silently."""
+    d = FaultInjection()
+
     def start(name: str) -> float:
-        return section.number(name, math.inf, check=lambda v: v >= 0,
+        return section.number(name, getattr(d, name), check=lambda v: v >= 0,
                               what=">= 0 s (or inf: never)")
 
     def duration(name: str) -> float:
-        return section.number(name, math.inf, check=lambda v: v > 0, what="> 0 s")
+        return section.number(name, getattr(d, name), check=lambda v: v > 0, what="> 0 s")
+
+    def channel(name: str) -> str:
+        return section.string(name, getattr(d, name), choices=FAULT_CHANNELS)
 
     faults = FaultInjection(
-        time_base=section.string("time_base", "run", choices=FAULT_TIME_BASES),
+        time_base=section.string("time_base", d.time_base, choices=FAULT_TIME_BASES),
         stuck_at_s=start("stuck_at_s"),
         stuck_duration_s=duration("stuck_duration_s"),
-        stuck_channel=section.string("stuck_channel", "both", choices=FAULT_CHANNELS),
+        stuck_channel=channel("stuck_channel"),
         nan_at_s=start("nan_at_s"),
         nan_duration_s=duration("nan_duration_s"),
-        nan_channel=section.string("nan_channel", "both", choices=FAULT_CHANNELS),
+        nan_channel=channel("nan_channel"),
         timeout_at_s=start("timeout_at_s"),
         timeout_duration_s=duration("timeout_duration_s"),
         spike_at_s=start("spike_at_s"),
-        spike_samples=section.integer("spike_samples", 1, minimum=1),
-        spike_accel_mps2=section.number("spike_accel_mps2", 0.0, check=math.isfinite,
-                                        what="finite"),
-        spike_disp_m=section.number("spike_disp_m", 0.0, check=math.isfinite, what="finite"),
+        spike_samples=section.integer("spike_samples", d.spike_samples, minimum=1),
+        spike_accel_mps2=section.number("spike_accel_mps2", d.spike_accel_mps2,
+                                        check=math.isfinite, what="finite"),
+        spike_disp_m=section.number("spike_disp_m", d.spike_disp_m, check=math.isfinite,
+                                    what="finite"),
     )
     section.finish()
     details = {"stuck": ("stuck_duration_s", "stuck_channel"),
@@ -244,21 +256,24 @@ def parse_table(section: Section, sample_rate_hz: float) -> TableEffects:
     """``[plant.table]``: every key optional; mode details without ``mode = true``
     are an error, so a mode cannot be configured and silently left off."""
     nyquist = 0.5 * sample_rate_hz
-    mode_enabled = section.boolean("mode", False)
-    small = section.number("mode_damping_small", 0.1, check=lambda v: 0 < v < 10,
-                           what="> 0 and < 10")
+    d = TableEffects()
+    mode_enabled = section.boolean("mode", d.mode_enabled)
+    small = section.number("mode_damping_small", d.mode_damping_small,
+                           check=lambda v: 0 < v < 10, what="> 0 and < 10")
     table = TableEffects(
         mode_enabled=mode_enabled,
-        mode_freq_hz=section.number("mode_freq_hz", 30.0, check=lambda v: 0 < v < nyquist,
+        mode_freq_hz=section.number("mode_freq_hz", d.mode_freq_hz,
+                                    check=lambda v: 0 < v < nyquist,
                                     what=f"> 0 and below the Nyquist frequency {nyquist} Hz"),
         mode_damping_small=small,
         mode_damping_large=section.number("mode_damping_large", small,
                                           check=lambda v: 0 < v < 10, what="> 0 and < 10"),
-        mode_force_ref_N=section.positive("mode_force_ref_N", 1000.0),
-        bearing_friction_N=section.non_negative("bearing_friction_N", 0.0),
-        bearing_smoothing_mps=section.positive("bearing_smoothing_mps", 1e-3),
-        extra_delay_s=section.number("extra_delay_s", 0.0, check=lambda v: 0 <= v <= 1.0,
-                                     what=">= 0 and <= 1 s"),
+        mode_force_ref_N=section.positive("mode_force_ref_N", d.mode_force_ref_N),
+        bearing_friction_N=section.non_negative("bearing_friction_N", d.bearing_friction_N),
+        bearing_smoothing_mps=section.positive("bearing_smoothing_mps",
+                                               d.bearing_smoothing_mps),
+        extra_delay_s=section.number("extra_delay_s", d.extra_delay_s,
+                                     check=lambda v: 0 <= v <= 1.0, what=">= 0 and <= 1 s"),
     )
     section.finish()
     if not mode_enabled:
@@ -269,27 +284,44 @@ def parse_table(section: Section, sample_rate_hz: float) -> TableEffects:
     return table
 
 
-def parse_plant(section: Section, system: SystemParams | None,
-                sample_rate_hz: float) -> PlantConfig:
-    """Validate ``[plant]`` (with its friction, storeys and faults)."""
+def parse_plant(section: Section, system: Any, sample_rate_hz: float) -> PlantConfig:
+    """Validate ``[plant]`` (with its friction, storeys, faults and table effects).
+
+    Parameters
+    ----------
+    section
+        The ``[plant]`` table.
+    system
+        The :class:`~nsbc_rt.config.SystemParams` of ``[system]`` (its storeys are
+        the springs' count), or None.
+    sample_rate_hz
+        The loop rate fs [Hz]: the RK4 substep is at most 1/fs.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key (``plant.friction.mu_min`` ...) and the file.
+    """
     period = 1.0 / sample_rate_hz
-    substep = section.number("substep_s", 5e-5, check=lambda v: 0 < v <= period,
+    d = PlantConfig()
+    substep = section.number("substep_s", d.substep_s, check=lambda v: 0 < v <= period,
                              what=f"> 0 and <= the sample period {period} s")
     fr = section.sub("friction", {})
-    mu_max = fr.number("mu_max", 0.22, check=lambda v: 0 <= v < 10, what=">= 0")
+    df = d.friction
+    mu_max = fr.number("mu_max", df.mu_max, check=lambda v: 0 <= v < 10, what=">= 0")
     friction = FrictionConfig(
-        enabled=fr.boolean("enabled", True),
+        enabled=fr.boolean("enabled", df.enabled),
         mu_max=mu_max,
-        mu_min=fr.number("mu_min", 0.15, check=lambda v: 0 <= v <= mu_max,
+        mu_min=fr.number("mu_min", df.mu_min, check=lambda v: 0 <= v <= mu_max,
                          what=f">= 0 and <= mu_max ({mu_max})"),
-        gamma_s_per_m=fr.non_negative("gamma_s_per_m", 20.0),
-        eps_v_mps=fr.positive("eps_v_mps", 0.001),
-        gravity_mps2=fr.positive("gravity_mps2", GRAVITY_MPS2),
+        gamma_s_per_m=fr.non_negative("gamma_s_per_m", df.gamma_s_per_m),
+        eps_v_mps=fr.positive("eps_v_mps", df.eps_v_mps),
+        gravity_mps2=fr.positive("gravity_mps2", df.gravity_mps2),
     )
     fr.finish()
     springs = []
     for sub in section.subs("storey"):
-        kind = sub.string("spring", "linear", choices=("linear", "trilinear"))
+        kind = sub.string("spring", StoreySpring.kind, choices=SPRING_KINDS)
         if kind == "trilinear":
             limits = sub.numbers("elastic_limits_m", length=2)
             ratios = sub.numbers("stiffness_ratios", length=2)
@@ -308,16 +340,40 @@ def parse_plant(section: Section, system: SystemParams | None,
     if not springs:
         springs = [StoreySpring() for _ in range(n_storeys)]
     plant = PlantConfig(
-        backend=section.string("backend", "sim"),
         substep_s=substep,
-        stroke_m=section.positive("stroke_m", 0.5),
-        accel_noise_rms_mps2=section.non_negative("accel_noise_rms_mps2", 0.02),
-        disp_noise_rms_m=section.non_negative("disp_noise_rms_m", 1e-5),
-        seed=section.integer("seed", 1, minimum=0),
+        stroke_m=section.positive("stroke_m", d.stroke_m),
+        accel_noise_rms_mps2=section.non_negative("accel_noise_rms_mps2",
+                                                  d.accel_noise_rms_mps2),
+        disp_noise_rms_m=section.non_negative("disp_noise_rms_m", d.disp_noise_rms_m),
+        seed=section.integer("seed", d.seed, minimum=0),
         friction=friction,
         springs=tuple(springs),
         faults=parse_faults(section.sub("faults", {})),
         table=parse_table(section.sub("table", {}), sample_rate_hz),
     )
+    if "backend" in section.data:
+        raise section.error("backend", "is not a known key: the simulated plant is always the "
+                                       "sim backend ([driver] backend names the daemon's)")
     section.finish()
     return plant
+
+
+def parse_settings(table: Mapping[str, Any], context: Any) -> PlantConfig:
+    """The registry's settings parser of the ``sim`` backend: ``[plant]``.
+
+    Parameters
+    ----------
+    table
+        The parsed ``[plant]`` table (``{}`` when the file has none: the defaults).
+    context
+        A :class:`~nsbc_rt.hardware.registry.SettingsContext`: the file, the
+        table's key (``plant``), the loop rate and ``[system]``.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key and the file, for an unknown key (``backend`` too: the
+        simulated plant is always the ``sim`` backend) or an impossible value.
+    """
+    return parse_plant(Section(table, context.key, context.file), context.system,
+                       context.sample_rate_hz)

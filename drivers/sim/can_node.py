@@ -5,9 +5,12 @@ the same delay and noise as ``simulate`` and the ``sim`` backend) behind the
 table's CAN gateway (:class:`nsbc_rt.drivers.can.gateway.Gateway`), paced by its own clock
 at the config's sample rate: every period it takes the newest drive frame, advances
 the plant and sends the sensor frames.  Its watchdog ramps the output to zero when
-the controller goes quiet.  The bus is the config's ``[driver.can]`` (the daemon's
-other end), or ``--interface``/``--channel``.  Transport faults for tests are
-command-line options.  On SIGTERM or SIGINT it prints its counters as one JSON line.
+the controller goes quiet while armed, and the output is held at zero while the
+controller's heartbeat says idle (disarmed).  The bus is the config's
+``[driver.can]`` (the daemon's other end), or ``--interface``/``--channel``.
+Transport faults for tests are command-line options.  On SIGTERM or SIGINT it
+prints its counters as one JSON line.  Not imported by the core: the CLI's
+``plant`` subcommand runs it.
 """
 
 from __future__ import annotations
@@ -58,10 +61,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="print only the final counters")
 
 
-def _can_config(config, args: argparse.Namespace):
-    from nsbc_rt.config.driver import CanConfig
+def _can_settings(config, args: argparse.Namespace):
+    """The config's ``[driver.can]`` (defaults if absent) with the bus options applied."""
+    from nsbc_rt.drivers.can.settings import CanSettings
 
-    can = config.driver.can if config.driver is not None and config.driver.can else CanConfig()
+    can = config.driver.settings_of("can") or CanSettings()
     changes = {k: v for k, v in (("interface", args.interface), ("channel", args.channel),
                                  ("bitrate", args.bitrate)) if v is not None}
     return dataclasses.replace(can, **changes)
@@ -69,15 +73,16 @@ def _can_config(config, args: argparse.Namespace):
 
 def run_plant_node(args: argparse.Namespace) -> int:
     """Run the node until SIGTERM/SIGINT or ``--duration``; print the counters."""
-    from nsbc_rt.config import load_config
     from nsbc_rt.drivers.can.backend import open_bus
     from nsbc_rt.drivers.can.gateway import G_TRIPS, Gateway, GatewayFaults
     from nsbc_rt.drivers.can.protocol import load_protocol
     from nsbc_rt.drivers.sim.plant import Plant
+
+    from nsbc_rt.config import load_config
     from nsbc_rt.rt.loop import Pacer, apply_rt_hygiene, release_rt_hygiene
 
     config = load_config(args.config)
-    can = _can_config(config, args)
+    can = _can_settings(config, args)
     faults = GatewayFaults(
         drop_fraction=args.drop_fraction, corrupt_fraction=args.corrupt_fraction,
         latency_s=args.latency_ms * 1e-3, jitter_s=args.jitter_ms * 1e-3,
@@ -127,8 +132,8 @@ def run_plant_node(args: argparse.Namespace) -> int:
             if gateway.counters[G_TRIPS] != trips:  # rare: report outside the steady state
                 trips = int(gateway.counters[G_TRIPS])
                 print(f"nsbc-rt plant: watchdog latched at sample {gateway.sample}: no valid "
-                      f"drive frame or heartbeat for {can.gateway_watchdog_s:g} s; ramping the "
-                      "output to zero", file=sys.stderr, flush=True)
+                      f"drive frame or heartbeat for {can.gateway_watchdog_s:g} s while armed; "
+                      "ramping the output to zero", file=sys.stderr, flush=True)
         stats = gateway.statistics()
         stats.update(overruns=pacer.overruns, missed_deadlines=pacer.missed)
         print(json.dumps(stats), flush=True)

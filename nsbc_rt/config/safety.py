@@ -1,0 +1,158 @@
+"""``[safety]``: the hard loop's safety limits, validated into :class:`SupervisorLimits`.
+
+The per-sample checks against these limits are :mod:`nsbc_rt.rt.supervisor`'s; their
+per-sample units are :func:`nsbc_rt.rt.limits.limits_array`'s.  Not real-time:
+validated once into a frozen dataclass.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+from nsbc_rt.errors import ConfigError
+
+__all__ = ["SupervisorLimits", "limits_from_mapping"]
+
+
+@dataclass(frozen=True)
+class SupervisorLimits:
+    """Safety limits of the hard loop (the ``[safety]`` table of a config).
+
+    Attributes
+    ----------
+    drive_stroke_m
+        Largest |command| [m], inside the table's stroke (0.5 m for the sim plant).
+    drive_velocity_mps, drive_accel_mps2
+        Largest |command velocity| [m/s] (first difference / T) and |command
+        acceleration| [m/s^2] (second difference / T^2).  Healthy NSBC on the
+        paper's plant reaches 2.2 m/s and 390 m/s^2 at 100 % Kobe (stick-slip
+        spikes pass through K_sigma).
+    sensor_timeout_samples
+        N: this many samples in a row without a new reading are a fault [-].
+    accel_range_mps2, disp_range_m
+        Full-scale ranges of the table accelerometer [m/s^2] and displacement
+        sensor [m]; a reading at or beyond full scale is a fault.
+    max_consecutive_overruns
+        K: this many overrun cycles in a row are a fault [-] (the development VM
+        stalls for up to ~25 ms about once a second).
+    ramp_velocity_mps, ramp_accel_mps2
+        Bounds of the ramp-down to zero [m/s, m/s^2], at most the drive limits (so
+        the ramp never trips the drive checks).  Started at the drive velocity
+        limit, a ramp runs on up to ``drive_velocity_mps^2 / (2 ramp_accel_mps2)``
+        (0.09 m by default) before it turns back.
+    divergence_enabled
+        Run the divergence detector (rules 1-3 of :mod:`nsbc_rt.rt.supervisor`).
+    divergence_window_s
+        tau of the short exponential mean squares P (sigma) and Q (drive) [s].
+    divergence_release_s
+        Release time constant of the reference's peak envelope R [s].
+    divergence_floor_mps2, divergence_ratio
+        Rule 1: sigma rms trips above both this floor [m/s^2] and ratio x R [-].
+    drive_level_mps2
+        Rule 2: the command acceleration's short rms trips above this [m/s^2]
+        (healthy NSBC: <= 86 m/s^2 at 100 % Kobe, IBC <= 23).
+    growth_window_s, growth_factor, growth_floor_mps2, growth_windows
+        Rule 3: window [s] (whole samples); energy ratio between consecutive
+        windows that counts as growing [-] (> 1; 1.4 per 50 ms is an amplitude
+        growth rate of ln(1.4) / 0.1 s = 3.4 /s); sigma rms below which a window
+        never grows [m/s^2]; growing windows in a row that trip [-].
+    sensor_stuck_samples
+        This many bit-identical new accelerometer readings in a row while the
+        command moves are a stuck sensor [-].
+    actuator_force_N
+        Force rating of the table's actuator [N]; checked before a run, against
+        (table + specimen mass) x peak reference acceleration
+        (nsbc_rt/records/capability.py), never per sample.  Unset: not checked.
+    """
+
+    drive_stroke_m: float = 0.45
+    drive_velocity_mps: float = 3.0
+    drive_accel_mps2: float = 1000.0
+    sensor_timeout_samples: int = 10
+    accel_range_mps2: float = 50.0
+    disp_range_m: float = 0.5
+    max_consecutive_overruns: int = 20
+    ramp_velocity_mps: float = 0.25
+    ramp_accel_mps2: float = 50.0
+    divergence_enabled: bool = True
+    divergence_window_s: float = 0.1
+    divergence_release_s: float = 2.0
+    divergence_floor_mps2: float = 1.0
+    divergence_ratio: float = 6.0
+    drive_level_mps2: float = 200.0
+    growth_window_s: float = 0.05
+    growth_factor: float = 1.4
+    growth_floor_mps2: float = 0.3
+    growth_windows: int = 6
+    sensor_stuck_samples: int = 50
+    actuator_force_N: float | None = None
+
+
+#: the fields validated as integers >= 1 (the others: numbers > 0, or booleans)
+_INTEGER_KEYS = ("sensor_timeout_samples", "max_consecutive_overruns", "growth_windows",
+                 "sensor_stuck_samples")
+
+
+def limits_from_mapping(data: Mapping, file: str, key: str = "safety") -> SupervisorLimits:
+    """Validate a ``[safety]`` TOML table into :class:`SupervisorLimits`.
+
+    Every key is optional (the defaults of :class:`SupervisorLimits`).  Not real-time.
+
+    Parameters
+    ----------
+    data
+        The parsed table (``{}`` when the file has none).
+    file, key
+        Config file and table name, for the error messages.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key.NAME`` and the file: an unknown key, a value of the wrong
+        type, a limit that is not positive and finite, an integer below 1, a
+        growth factor <= 1, or a ramp bound above its drive limit.
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError("must be a table", file=file, key=key)
+
+    def error(name: str, message: str) -> ConfigError:
+        return ConfigError(message, file=file, key=f"{key}.{name}")
+
+    defaults = SupervisorLimits()
+    names = [f.name for f in fields(SupervisorLimits)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise error(unknown[0], "is not a known key" + (
+            f" (unknown keys: {', '.join(unknown)})" if len(unknown) > 1 else ""))
+    values: dict[str, Any] = {}
+    for name in names:
+        default = getattr(defaults, name)
+        value = data.get(name, default)
+        if default is None and value is None:  # optional and not given
+            values[name] = None
+            continue
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise error(name, f"must be true or false, not {value!r}")
+        elif name in _INTEGER_KEYS:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise error(name, f"must be an integer, not {value!r}")
+            if value < 1:
+                raise error(name, f"must be >= 1, not {value!r}")
+        else:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise error(name, f"must be a number, not {value!r}")
+            value = float(value)
+            if not 0.0 < value < math.inf:
+                raise error(name, f"must be > 0 and finite, not {value!r}")
+        values[name] = value
+    if values["growth_factor"] <= 1.0:
+        raise error("growth_factor", f"must be > 1, not {values['growth_factor']!r}")
+    for ramp, drive in (("ramp_velocity_mps", "drive_velocity_mps"),
+                        ("ramp_accel_mps2", "drive_accel_mps2")):
+        if values[ramp] > values[drive]:
+            raise error(ramp, f"must be <= {drive} ({values[drive]}), not {values[ramp]!r}")
+    return SupervisorLimits(**values)
