@@ -27,7 +27,7 @@ Then (3) one more run at 5 kHz with the daemon's telemetry and logger processes
 started by ``Daemon.start()`` exactly as ``nsbc-rt daemon`` does, with a Zenoh
 subscriber on the telemetry in this process, all on 127.0.0.1), measuring their
 CPU time over wall time from ``/proc/<pid>/stat``.  Last (4), a diagnostic:
-``HardLoop.cycle`` timed in this process at the first rate, back to back
+``Executor.cycle`` (the hard loop's) timed in this process at the first rate, back to back
 ("hot"), paced like the loop, and paced by a busy-wait that never idles.
 
 cyclictest and the loop count differently after a stall.  cyclictest skips
@@ -517,7 +517,7 @@ def run_loop(config_path: Path, record, scale: float, duration_s: float,
 
         deadline = t_start + duration_s + 60.0
         while True:
-            state = daemon.control.get(cb.C_STATE)
+            state = daemon.control.get("state")
             now = time.monotonic()
             if "begin" not in marks and now - t_start >= min(3.0, duration_s / 4):
                 mark("begin")
@@ -527,15 +527,14 @@ def run_loop(config_path: Path, record, scale: float, duration_s: float,
             if now > deadline:
                 raise RuntimeError("the run did not end in time")
             time.sleep(0.1)
-        while daemon.control.get(cb.C_STATE) == RAMP_DOWN:
+        while daemon.control.get("state") == RAMP_DOWN:
             time.sleep(0.05)
-        final_state = daemon.control.get(cb.C_STATE)
+        final_state = daemon.control.get("state")
         alongside_result = finish_alongside() if finish_alongside is not None else None
         time.sleep(1.5 if consumers else 0.1)  # last batches and chunks out
         rows, _, dropped = daemon.samples.read(0)
-        words = {name: daemon.control.get(getattr(cb, name)) for name in
-                 ("C_OVERRUNS", "C_MISSED", "C_FAULT_FLAGS", "C_MAX_CONSECUTIVE_OVERRUNS",
-                  "C_RESYNCS")}
+        words = {name: daemon.control.get(name) for name in
+                 ("overruns", "missed", "fault_flags", "max_consecutive_overruns", "resyncs")}
         t0, cpu0 = marks["begin"]
         t1, cpu1 = marks["end"]
         for name in pids:
@@ -595,7 +594,7 @@ def _floor_kernel():
 
 
 def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int) -> dict:
-    """``HardLoop.cycle`` timed in this process: back to back, paced, and busy-waiting.
+    """``Executor.cycle`` (the hard loop's) timed in this process: back to back, paced, and busy-waiting.
 
     Isolates what the paced loop's compute time is made of: the same RUNNING
     cycle (simulated plant, NSBC/LM1, rings) run hot, back to back; paced at
@@ -610,10 +609,10 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
     from nsbc_rt.control.design import design_from_config
     from nsbc_rt.records.prepare import prepare_reference
     from nsbc_rt.rt import control_block as cb
-    from nsbc_rt.rt.controller import pack_design
+    from nsbc_rt.rt.controller import NsbcController, pack_design
     from nsbc_rt.rt.loop import Pacer, apply_rt_hygiene, release_rt_hygiene
+    from nsbc_rt.rt.plan import load_plan, save_plan
     from nsbc_rt.rt.ring import DEFAULT_DIR, EventRing, SampleRing
-    from nsbc_rt.rt.states import Command, State
     from nsbc_rt.service.hardloop import HardLoop, open_configured_driver
 
     config = load_config(config_path)
@@ -623,9 +622,8 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
     control = cb.ControlBlock(DEFAULT_DIR / f"{tag}-control", create=True)
     ref = prepare_reference(record, config.sample_rate_hz, scale, config.reference)
     plan = config_path.with_suffix(".cycle-plan.npz")
-    np.savez(plan, **pack_design(design_from_config(config, "nsbc", "LM1")),
-             reference_accel=ref.accel_mps2, reference_vel=ref.vel_mps,
-             reference_disp=ref.disp_m)
+    save_plan(plan, pack_design(design_from_config(config, "nsbc", "LM1")), ref.accel_mps2,
+              ref.vel_mps, ref.disp_m)
     period = round(1e9 / config.sample_rate_hz)
     result: dict = {"sample_rate_hz": config.sample_rate_hz, "samples": samples}
     clock = time.monotonic_ns
@@ -633,14 +631,16 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
         with open_configured_driver(config) as driver:
             loop = HardLoop(config, driver, ring, events, control)
             loop.warm_up()
-            loop._apply(Command.LOAD, State.LOADED, str(plan))
-            loop.state = State.ARMED
+            executor = loop.executor
+            loaded = load_plan(plan)
             touch = _floor_kernel()
             scratch = np.zeros(8)
             touch(scratch)
             for mode, priority in (("hot", 80), ("paced", 80), ("paced_prewarm", 80),
                                    ("busy_wait", 0), ("paced_floor", 80)):
-                loop._apply(Command.START, State.RUNNING, "")
+                executor.load(NsbcController.from_packed(loaded.packed), loaded.reference)
+                executor.arm()
+                executor.start({"run_id": len(result)})
                 settings = RealtimeConfig(sched_fifo_priority=priority)
                 apply_rt_hygiene(settings)
                 pacer = Pacer(period, config.realtime.spin_ns)
@@ -651,8 +651,8 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
                         if mode == "paced":
                             pacer.wait()
                         elif mode == "paced_prewarm":
-                            pacer.sleep_before(loop.prewarm_ns)
-                            loop.prewarm()
+                            pacer.sleep_before(executor.prewarm_ns)
+                            executor.prewarm()
                             pacer.wait()
                         elif mode == "busy_wait":
                             while clock() < pacer.deadline_ns:
@@ -665,15 +665,17 @@ def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int)
                             pacer.finish_cycle()
                             continue
                         start = clock()
-                        loop.cycle(0, start)
+                        executor.cycle(0, start)
                         times[i] = clock() - start
                         pacer.finish_cycle()
                 finally:
                     release_rt_hygiene(settings)
+                executor.stop()  # ramp down, unpaced, before the next mode's run
+                while executor.running:
+                    executor.cycle(0, clock())
                 times *= 1e-3
                 result[mode] = {"p50_us": float(np.percentile(times, 50)),
                                 "p99_us": float(np.percentile(times, 99))}
-                loop.state = State.ARMED
     finally:
         ring.close()
         events.close()
@@ -793,7 +795,7 @@ def summarize(results: dict) -> str:
     if "cycle_cost" in results:
         c = results["cycle_cost"]
         lines.append("")
-        lines.append(f"in-process HardLoop.cycle at {c['sample_rate_hz']:.0f} Hz ({c['samples']} "
+        lines.append(f"in-process Executor.cycle at {c['sample_rate_hz']:.0f} Hz ({c['samples']} "
                      "samples each): " + ", ".join(
                          f"{mode} p50 {c[mode]['p50_us']:.1f} / p99 {c[mode]['p99_us']:.1f} us"
                          for mode in ("hot", "paced", "paced_prewarm", "busy_wait",

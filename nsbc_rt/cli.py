@@ -78,14 +78,18 @@ def _run_case(job: tuple) -> dict:
 
 def _print_table(rows: list[dict], stream) -> None:
     header = (f"{'controller':<10} {'model':<8} {'scale':>6} {'S_t %':>7} {'S_f %':>7} "
-              f"{'slide mm':>9} {'drift mm':>9} {'slid':>5}")
+              f"{'slide mm':>9} {'drift mm':>9} {'slid':>5}  end")
     print(header, file=stream)
     print("-" * len(header), file=stream)
     for row in rows:
+        end = "completed" if row["completed"] else (
+            f"FAULT {','.join(row['faults'])} at {row['samples']} samples"
+            if row["faults"] else f"stopped at {row['samples']} samples")
         print(f"{row['controller']:<10} {row['model']:<8} {row['scale']:>6.2f} "
               f"{row['S_t']:>7.2f} {row['S_f']:>7.2f} "
               f"{1000 * row['max_sliding_displacement_m']:>9.1f} "
-              f"{1000 * row['max_drift_m']:>9.2f} {str(row['slid']).lower():>5}", file=stream)
+              f"{1000 * row['max_drift_m']:>9.2f} {str(row['slid']).lower():>5}  {end}",
+              file=stream)
 
 
 # --------------------------------------------------------------------------- commands

@@ -125,21 +125,25 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
 
 
 @contextlib.contextmanager
-def paper_daemon(folder: Path, rig_prefix: str = "test"):
-    """``nsbc-rt daemon`` on configs/paper-sim.toml with its own port, rig name, run and
-    shared-memory folders; yields ``(proc, config_path, folder)`` once it answers
-    ``status``, and stops it with SIGTERM, by its PID, afterwards."""
+def paper_daemon(folder: Path, rig_prefix: str = "test", config_name: str = "paper-sim.toml",
+                 edits: tuple[tuple[str, str], ...] = ()):
+    """``nsbc-rt daemon`` on ``configs/<config_name>`` with its own port, rig name, run and
+    shared-memory folders, and the text ``edits`` (old, new) applied to the config;
+    yields ``(proc, config_path, folder)`` once it answers ``status``, and stops it
+    with SIGTERM, by its PID, afterwards."""
     import os
+    import re
     import signal
     import subprocess
     import time
 
-    paper = Path(__file__).resolve().parents[1] / "configs" / "paper-sim.toml"
-    text = paper.read_text()
-    for old, new in (('rig = "paper-sim"', f'rig = "{rig_prefix}{os.getpid()}"'),
-                     ("port = 7447", f"port = {free_port()}"),
+    paper = Path(__file__).resolve().parents[1] / "configs" / config_name
+    text = re.sub(r'^rig = "[^"]*"', f'rig = "{rig_prefix}{os.getpid()}"', paper.read_text(),
+                  count=1, flags=re.MULTILINE)
+    for old, new in (("port = 7447", f"port = {free_port()}"),
                      ('run_dir = "runs"', f'run_dir = "{folder / "runs"}"'),
-                     ("ring_seconds = 10.0", f'ring_seconds = 10.0\nshm_dir = "{folder}"')):
+                     ("ring_seconds = 10.0", f'ring_seconds = 10.0\nshm_dir = "{folder}"'),
+                     *edits):
         assert old in text, old
         text = text.replace(old, new)
     config = folder / "daemon.toml"

@@ -401,16 +401,16 @@ def test_killing_logger_and_telemetry_mid_run_leaves_the_loop_alone(tmp_path):
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
             def running_past(sample: int):
-                return (control.get(cb.C_STATE) == State.RUNNING
-                        and control.get(cb.C_SAMPLE) >= sample)
+                return (control.get("state") == State.RUNNING
+                        and control.get("sample") >= sample)
 
             _wait_for(lambda: running_past(3000), 60, "the run did not start")
-            killed_logger_at = control.get(cb.C_SAMPLE)
+            killed_logger_at = control.get("sample")
             os.kill(first["logger"], signal.SIGKILL)
             _wait_for(lambda: daemon.children().get("logger") not in (None, first["logger"]),
                       10, "the logger was not restarted")
             _wait_for(lambda: running_past(6000), 30, "the run stopped")
-            killed_telemetry_at = control.get(cb.C_SAMPLE)
+            killed_telemetry_at = control.get("sample")
             os.kill(first["telemetry"], signal.SIGKILL)
             _wait_for(lambda: daemon.children().get("telemetry") not in (None,
                                                                         first["telemetry"]),
@@ -476,9 +476,9 @@ def test_sigterm_mid_run_ramps_down_flushes_the_log_and_exits_cleanly(tmp_path):
                                 "--config", str(daemon.config_path)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            _wait_for(lambda: control.get(cb.C_STATE) == State.RUNNING
-                      and control.get(cb.C_SAMPLE) >= 3000, 60, "the run did not start")
-            terminated_at = control.get(cb.C_SAMPLE)
+            _wait_for(lambda: control.get("state") == State.RUNNING
+                      and control.get("sample") >= 3000, 60, "the run did not start")
+            terminated_at = control.get("sample")
             daemon.proc.send_signal(signal.SIGTERM)
             daemon.proc.wait(timeout=60)
         finally:

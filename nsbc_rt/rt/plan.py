@@ -56,7 +56,7 @@ def validate_packed(packed: dict[str, np.ndarray], source: str = "design") -> No
         raise fail("sos", "must hold finite floating-point coefficients")
     if not np.all(sos[:, 3] == 1.0):
         bad = int(np.argmax(sos[:, 3] != 1.0))
-        raise fail("sos", f"section {bad} has a0 = {sos[bad, 3]!r}, not 1")
+        raise fail("sos", f"section {bad} has a0 = {float(sos[bad, 3])!r}, not 1")
     sections = np.asarray(packed["sections"])
     if sections.shape != (8,) or not np.issubdtype(sections.dtype, np.integer):
         raise fail("sections", f"must be 8 integers, not {sections.dtype} {sections.shape}")

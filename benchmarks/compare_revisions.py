@@ -1,0 +1,124 @@
+"""Benchmark two checkouts against each other in one run: controller step, closed loop, hard loop.
+
+Each checkout is a folder with its own virtualenv (``DIR/.venv``, the project
+installed in it).  For every round the three benchmarks run once for each
+checkout, alternating which goes first, so that the machine's noise of a
+minute falls on both alike:
+
+* ``bench_controller_step.py --json``: the per-sample controller step (median, p99);
+* ``bench_closed_loop.py --json``: an offline run's wall time and cost per sample,
+  and the paper's 18-run reproduction through the CLI with 1 and 2 jobs;
+* ``bench_loop.py`` at 1 kHz (no cyclictest, no consumers): the hard loop's
+  per-sample compute time (p50, p99) from its ring.
+
+It reports each figure's median over the rounds for both checkouts and the
+ratio candidate / baseline (below 1: the candidate is faster).
+
+Run (as root, for the hard loop's SCHED_FIFO and mlockall)::
+
+    python benchmarks/compare_revisions.py --baseline ../baseline [--candidate .]
+        [--rounds 3] [--loop-duration 30] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _python(tree: Path) -> Path:
+    python = tree / ".venv" / "bin" / "python"
+    if not python.exists():
+        raise SystemExit(f"{tree}: no .venv/bin/python (python3 -m venv .venv && "
+                         ".venv/bin/pip install -e . in that checkout)")
+    return python
+
+
+def _json_of(command: list[str], cwd: Path) -> dict:
+    proc = subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=3600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(command)} failed:\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def controller_step(tree: Path) -> dict:
+    out = _json_of([str(_python(tree)), "benchmarks/bench_controller_step.py", "--json"], tree)
+    return {"controller_step_median_us": out["fast_median_us"],
+            "controller_step_p99_us": out["fast_p99_us"]}
+
+
+def closed_loop(tree: Path) -> dict:
+    out = _json_of([str(_python(tree)), "benchmarks/bench_closed_loop.py", "--json"], tree)
+    return {"closed_loop_run_wall_s": out["run_wall_median_s"],
+            "closed_loop_us_per_sample": out["us_per_sample_median"],
+            "reproduction_jobs1_wall_s": out["reproduction_18_runs_wall_s_jobs1"],
+            "reproduction_jobs2_wall_s": out["reproduction_18_runs_wall_s_jobs2"]}
+
+
+def hard_loop(tree: Path, duration_s: int) -> dict:
+    with tempfile.TemporaryDirectory(prefix="nsbc-compare-") as tmp:
+        report = Path(tmp) / "loop.json"
+        proc = subprocess.run(
+            [str(_python(tree)), "benchmarks/bench_loop.py", "--rates", "1000", "--duration",
+             str(duration_s), "--no-cyclictest", "--no-consumers", "--cycle-samples", "0",
+             "--host-probe-s", "1", "--json", str(report)],
+            cwd=tree, capture_output=True, text=True, timeout=3600)
+        if proc.returncode != 0:
+            raise RuntimeError(f"bench_loop.py failed in {tree}:\n{proc.stderr[-2000:]}")
+        results = json.loads(report.read_text())
+    compute = results["by_rate"]["1000"]["rounds"][0]["loop"]["compute"]
+    return {"loop_1khz_compute_p50_us": compute["p50_us"],
+            "loop_1khz_compute_p99_us": compute["p99_us"]}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline", required=True, type=Path, help="the other checkout")
+    parser.add_argument("--candidate", default=REPO, type=Path, help="default: this one")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--loop-duration", type=int, default=30, help="hard-loop run [s]")
+    parser.add_argument("--json", help="also write the results to this file")
+    args = parser.parse_args()
+    trees = {"baseline": args.baseline.resolve(), "candidate": args.candidate.resolve()}
+    benches = (controller_step, closed_loop,
+               lambda tree: hard_loop(tree, args.loop_duration))
+    samples: dict[str, dict[str, list[float]]] = {name: {} for name in trees}
+    started = time.monotonic()
+    for index in range(args.rounds):
+        for bench in benches:
+            order = list(trees) if index % 2 == 0 else list(reversed(trees))
+            for name in order:
+                for key, value in bench(trees[name]).items():
+                    samples[name].setdefault(key, []).append(float(value))
+        print(f"round {index + 1}/{args.rounds} done ({time.monotonic() - started:.0f} s)",
+              file=sys.stderr)
+    rows = {}
+    for key in samples["baseline"]:
+        base = statistics.median(samples["baseline"][key])
+        cand = statistics.median(samples["candidate"][key])
+        rows[key] = {"baseline_median": base, "candidate_median": cand,
+                     "ratio": cand / base if base else None,
+                     "baseline_all": samples["baseline"][key],
+                     "candidate_all": samples["candidate"][key]}
+    print(f"{'figure':<30} {'baseline':>10} {'candidate':>10} {'ratio':>7}")
+    for key, row in rows.items():
+        ratio = "" if row["ratio"] is None else f"{row['ratio']:.3f}"
+        print(f"{key:<30} {row['baseline_median']:>10.3f} {row['candidate_median']:>10.3f} "
+              f"{ratio:>7}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"trees": {k: str(v) for k, v in trees.items()},
+                                               "rounds": args.rounds, "figures": rows},
+                                              indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
