@@ -484,7 +484,6 @@ def run_loop(config_path: Path, record, scale: float, duration_s: float,
     called once the run has ended; what that returns is stored under
     ``"alongside"`` (the ``concurrent`` mode's cyclictest on the other CPU).
     """
-    from nsbc_rt.rt import control_block as cb
     from nsbc_rt.rt.ring import FIELD_INDEX
     from nsbc_rt.service.daemon import Daemon
 
@@ -594,7 +593,7 @@ def _floor_kernel():
 
 
 def cycle_cost_in_process(config_path: Path, record, scale: float, samples: int) -> dict:
-    """``Executor.cycle`` (the hard loop's) timed in this process: back to back, paced, and busy-waiting.
+    """The hard loop's ``Executor.cycle`` timed in this process: hot, paced, busy-waiting.
 
     Isolates what the paced loop's compute time is made of: the same RUNNING
     cycle (simulated plant, NSBC/LM1, rings) run hot, back to back; paced at

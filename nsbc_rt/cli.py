@@ -45,12 +45,21 @@ def _sweep_scales(text: str) -> tuple[float, float, float]:
     return first, last, step
 
 
+def _controller(text: str) -> str:
+    """A controller mode of :data:`nsbc_rt.config.CONTROLLER_MODES` (imported when used)."""
+    from nsbc_rt.config import CONTROLLER_MODES
+
+    if text not in CONTROLLER_MODES:
+        raise argparse.ArgumentTypeError(
+            f"the controller must be one of {', '.join(CONTROLLER_MODES)}, not {text!r}")
+    return text
+
+
 def _case(text: str) -> tuple[str, str]:
     controller, sep, model = text.partition(":")
-    if not sep or controller not in ("ibc", "nsbc") or not model:
-        raise argparse.ArgumentTypeError(
-            f"--case must be CONTROLLER:MODEL with CONTROLLER ibc or nsbc, not {text!r}")
-    return controller, model
+    if not sep or not model:
+        raise argparse.ArgumentTypeError(f"--case must be CONTROLLER:MODEL, not {text!r}")
+    return _controller(controller), model
 
 
 def _load_record(args: argparse.Namespace):
@@ -434,8 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--format", help="force the record format (default: detect)")
         add_read_options(p, with_format=False)
         p.add_argument("--scale", type=float, default=1.0, help="scale factor, e.g. 0.8")
-        p.add_argument("--controller", choices=("ibc", "nsbc"),
-                       help="controller (default: the config's first nsbc case)")
+        p.add_argument("--controller", type=_controller,
+                       help="controller mode, ibc or nsbc (default: the config's first nsbc "
+                            "case)")
         p.add_argument("--model", help="linear model (default: the config's first nsbc case)")
 
     for name, text in (("load", "parse, prepare and check a record; send it to the daemon"),

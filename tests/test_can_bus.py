@@ -9,6 +9,7 @@ from pathlib import Path
 
 import can
 import pytest
+
 from nsbc_rt.drivers.canbus.wire import frame_bits
 
 

@@ -12,6 +12,8 @@ import can
 import cantools
 import numpy as np
 import pytest
+
+from nsbc_rt.config import load_config
 from nsbc_rt.drivers.can.backend import CanDriver
 from nsbc_rt.drivers.can.protocol import (
     DEFAULT_DBC,
@@ -28,8 +30,6 @@ from nsbc_rt.drivers.can.protocol import (
     load_protocol,
 )
 from nsbc_rt.drivers.can.settings import CanSettings
-
-from nsbc_rt.config import load_config
 from nsbc_rt.errors import DriverError
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,

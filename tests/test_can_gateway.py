@@ -12,6 +12,8 @@ import cantools
 import numpy as np
 import pytest
 from helpers import cli
+
+from nsbc_rt.config import load_config
 from nsbc_rt.drivers.can.gateway import Gateway, GatewayFaults
 from nsbc_rt.drivers.can.protocol import (
     DEFAULT_DBC,
@@ -23,8 +25,6 @@ from nsbc_rt.drivers.can.protocol import (
 )
 from nsbc_rt.drivers.can.settings import CanSettings
 from nsbc_rt.drivers.sim.plant import Plant
-
-from nsbc_rt.config import load_config
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
 

@@ -6,9 +6,9 @@ import dataclasses
 
 import numpy as np
 import pytest
-from nsbc_rt.drivers.sim.settings import StoreySpring
 
 from nsbc_rt.config import load_config
+from nsbc_rt.drivers.sim.settings import StoreySpring
 from nsbc_rt.records import read_record
 from nsbc_rt.records.prepare import prepare_reference
 from nsbc_rt.records.synthetic import synthetic_record
@@ -67,10 +67,9 @@ def test_linear_plant_exact_model_sigma_at_round_off(config, fs, delay_s):
     sigma is 1.1e-9 m/s^2 against a 3 m/s^2 table (3.7e-10 relative), 1e-11 at
     1 kHz.  It does not change with the RK4 substep (1e-4 .. 1.25e-5 s at
     10 kHz: 1.06-1.12e-9), so it is round-off, not integration error.  Its last
-    digits depend on the library builds: an absolute 1e-9 passed CI on
-    2026-12-14 and failed on 2026-12-17 at 1.12e-9 after a fresh install
-    (numpy 2.4.6, scipy 1.17.1, numba 0.68.1), hence a bound relative to the
-    table's peak acceleration.
+    digits depend on the library builds (an absolute 1e-9 is met by some builds
+    and missed at 1.12e-9 by numpy 2.4.6, scipy 1.17.1, numba 0.68.1), so the
+    bound is relative to the table's peak acceleration.
     """
     linear = _linear(config, fs, delay_s)
     record = synthetic_record(seed=3, duration_s=8.0, pga_mps2=3.0)

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import run_hard_loop
-from nsbc_rt.drivers.sim.layout import NOISE_ROWS
-from nsbc_rt.drivers.sim.settings import FaultInjection
 
 from nsbc_rt.config import load_config
+from nsbc_rt.drivers.sim.layout import NOISE_ROWS
+from nsbc_rt.drivers.sim.settings import FaultInjection
 from nsbc_rt.hardware.registry import open_driver
 from nsbc_rt.rt import compiled_cycle as cc
 from nsbc_rt.rt import cycle

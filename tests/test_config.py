@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from nsbc_rt.drivers.can.settings import CanSettings
-from nsbc_rt.drivers.sim.settings import PlantConfig, StoreySpring
 
 from nsbc_rt.config import SupervisorLimits, load_config, parse_config
+from nsbc_rt.drivers.can.settings import CanSettings
+from nsbc_rt.drivers.sim.settings import PlantConfig, StoreySpring
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.hardware import registry
 

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from nsbc_rt.drivers.sim.backend import SimPlantDriver
-from nsbc_rt.drivers.sim.settings import FrictionConfig, PlantConfig, StoreySpring
 
 from nsbc_rt.config import Storey, SystemParams, load_config
+from nsbc_rt.drivers.sim.backend import SimPlantDriver
+from nsbc_rt.drivers.sim.settings import FrictionConfig, PlantConfig, StoreySpring
 from nsbc_rt.errors import DriverError
 from nsbc_rt.hardware import registry
 from nsbc_rt.hardware.driver import (

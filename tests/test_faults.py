@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import run_hard_loop
+
+from nsbc_rt.config import Storey, SystemParams, load_config
 from nsbc_rt.drivers.sim.backend import SimPlantDriver
 from nsbc_rt.drivers.sim.faults import FaultInjector
 from nsbc_rt.drivers.sim.settings import FaultInjection, PlantConfig, StoreySpring
-
-from nsbc_rt.config import Storey, SystemParams, load_config
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,

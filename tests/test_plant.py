@@ -7,13 +7,13 @@ import math
 
 import numpy as np
 import pytest
+from scipy import signal
+
+from nsbc_rt.config import Storey, SystemParams
 from nsbc_rt.drivers.sim import plant as plant_module
 from nsbc_rt.drivers.sim.backend import SimPlantDriver
 from nsbc_rt.drivers.sim.plant import Plant, split_delay
 from nsbc_rt.drivers.sim.settings import FrictionConfig, PlantConfig, StoreySpring
-from scipy import signal
-
-from nsbc_rt.config import Storey, SystemParams
 from nsbc_rt.errors import ConfigError
 
 # Paper Section 3.1.1 (Tables 1-3)

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from nsbc_rt.drivers.sim.backend import SimPlantDriver
-from nsbc_rt.drivers.sim.layout import P_N_STATE, pack_params
-from nsbc_rt.drivers.sim.settings import FrictionConfig, PlantConfig, StoreySpring, TableEffects
 
 from nsbc_rt.config import Storey, SystemParams, load_config, parse_config
 from nsbc_rt.control.models import stick_state_g0d
+from nsbc_rt.drivers.sim.backend import SimPlantDriver
+from nsbc_rt.drivers.sim.layout import P_N_STATE, pack_params
+from nsbc_rt.drivers.sim.settings import FrictionConfig, PlantConfig, StoreySpring, TableEffects
 from nsbc_rt.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]

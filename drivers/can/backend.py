@@ -54,6 +54,7 @@ from typing import Any
 
 import can as pycan
 import numpy as np
+
 from nsbc_rt.drivers.can.protocol import (
     GW_STATUS_STROKE_LIMIT,
     GW_STATUS_WATCHDOG,
@@ -65,7 +66,6 @@ from nsbc_rt.drivers.can.protocol import (
     load_protocol,
 )
 from nsbc_rt.drivers.can.settings import CanSettings
-
 from nsbc_rt.errors import DriverError
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,

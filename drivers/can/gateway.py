@@ -40,6 +40,7 @@ from typing import Any
 
 import can as pycan
 import numpy as np
+
 from nsbc_rt.drivers.can.protocol import (
     FAULT_WATCHDOG,
     GW_STATUS_DISABLED,
@@ -52,7 +53,6 @@ from nsbc_rt.drivers.can.protocol import (
     Protocol,
 )
 from nsbc_rt.drivers.can.settings import CanSettings
-
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import (
     MEAS_STATUS,

@@ -44,7 +44,6 @@ from nsbc_rt.drivers.canbus.wire import (
     RECORD_SIZE,
     frame_bits,
 )
-
 from nsbc_rt.errors import NsbcError
 
 #: the last part of a wait for the wire that is spun, not slept [ns]

@@ -16,6 +16,7 @@ import socket
 from typing import Any
 
 import can
+
 from nsbc_rt.drivers.canbus.wire import (
     FLAG_BRS,
     FLAG_ERROR,

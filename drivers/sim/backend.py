@@ -26,6 +26,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from nsbc_rt.config import SystemParams
 from nsbc_rt.drivers.sim.faults import FaultInjector
 from nsbc_rt.drivers.sim.layout import (
     R_ACTUATOR_FORCE,
@@ -48,8 +50,6 @@ from nsbc_rt.drivers.sim.layout import (
 )
 from nsbc_rt.drivers.sim.plant import Plant, advance_io
 from nsbc_rt.drivers.sim.settings import PlantConfig
-
-from nsbc_rt.config import SystemParams
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import (
     MEAS_TABLE_ACCEL,

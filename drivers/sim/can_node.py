@@ -73,12 +73,11 @@ def _can_settings(config, args: argparse.Namespace):
 
 def run_plant_node(args: argparse.Namespace) -> int:
     """Run the node until SIGTERM/SIGINT or ``--duration``; print the counters."""
+    from nsbc_rt.config import load_config
     from nsbc_rt.drivers.can.backend import open_bus
     from nsbc_rt.drivers.can.gateway import G_TRIPS, Gateway, GatewayFaults
     from nsbc_rt.drivers.can.protocol import load_protocol
     from nsbc_rt.drivers.sim.plant import Plant
-
-    from nsbc_rt.config import load_config
     from nsbc_rt.rt.loop import Pacer, apply_rt_hygiene, release_rt_hygiene
 
     config = load_config(args.config)

@@ -52,9 +52,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from nsbc_rt.drivers.sim.settings import FaultInjection
 from numba import njit
 
+from nsbc_rt.drivers.sim.settings import FaultInjection
 from nsbc_rt.hardware.driver import MEAS_TABLE_ACCEL, MEAS_TABLE_DISP, MEASUREMENT_SIZE
 
 # --------------------------------------------------------------------------- buffer layout

@@ -12,9 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from nsbc_rt.drivers.sim.settings import PlantConfig, StoreySpring
 
 from nsbc_rt.config import SystemParams
+from nsbc_rt.drivers.sim.settings import PlantConfig, StoreySpring
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import MEASUREMENT_SIZE
 

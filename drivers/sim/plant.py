@@ -30,6 +30,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import carray, cfunc, njit
+from numba.extending import register_jitable
+
+from nsbc_rt.config import SystemParams
 from nsbc_rt.drivers.sim.layout import (
     NOISE_ROWS,
     P_ACCEL_NOISE,
@@ -112,10 +116,6 @@ from nsbc_rt.drivers.sim.layout import (
 )
 from nsbc_rt.drivers.sim.settings import PlantConfig
 from nsbc_rt.drivers.sim.table_effects import bearing_force, mode_damping, table_drive
-from numba import carray, cfunc, njit
-from numba.extending import register_jitable
-
-from nsbc_rt.config import SystemParams
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,

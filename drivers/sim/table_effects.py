@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 
+from numba.extending import register_jitable
+
 from nsbc_rt.drivers.sim.layout import (
     P_BEARING_FRICTION,
     P_BEARING_VEL,
@@ -18,7 +20,6 @@ from nsbc_rt.drivers.sim.layout import (
     P_MODE_ZETA_SMALL,
     X_ACT_DRIVE,
 )
-from numba.extending import register_jitable
 
 
 @register_jitable
