@@ -141,3 +141,29 @@ def test_whole_run_matches_at_other_rates(tmp_path, rate):
     config = load_config(path)
     plain, compiled = _both(tmp_path, config, scale=0.5)
     _assert_same(plain, compiled)
+
+
+def test_an_offline_run_is_the_same_compiled_or_not_recording_included():
+    """run_offline's compiled stretches against its Python cycle: rows and the plant's
+    recording (written by the compiled kernel as ``write`` writes it) bit for bit."""
+    from nsbc_rt.control.design import design_from_config
+    from nsbc_rt.records.prepare import prepare_reference
+    from nsbc_rt.records.synthetic import synthetic_record
+    from nsbc_rt.rt.controller import NsbcController
+    from nsbc_rt.rt.offline import run_offline
+
+    config = load_config(PAPER_CONFIG)
+    ref = prepare_reference(synthetic_record(), config.sample_rate_hz, 0.8, config.reference)
+    reference = np.vstack([ref.accel_mps2, ref.vel_mps, ref.disp_m])
+    design = design_from_config(config, "nsbc", "LM1")
+    fast, plain = (run_offline(config, NsbcController(design), reference, compiled=compiled)
+                   for compiled in (True, False))
+    assert fast.rows.keys() == plain.rows.keys() and fast.rows["sample"].size > 10_000
+    for name in fast.rows:
+        if name != "compute_us":
+            np.testing.assert_array_equal(fast.rows[name], plain.rows[name], err_msg=name)
+    assert fast.plant.keys() == plain.plant.keys()
+    for name in fast.plant:
+        np.testing.assert_array_equal(fast.plant[name], plain.plant[name], err_msg=name)
+    assert fast.plant["drive"].size == fast.rows["drive"].size
+    np.testing.assert_array_equal(fast.plant["drive"], fast.rows["drive"])

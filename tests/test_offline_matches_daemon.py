@@ -40,10 +40,6 @@ pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
 KOBE = "kobe1995_jma_ns.AT2"
-#: the experiment's pre-flight refuses LM1 (that is its job); off, so the daemon runs it
-NO_PREFLIGHT = ("[preflight]                   # stability margins checked at arm and by "
-                "`stability --sweep`\nenabled = true",
-                "[preflight]\nenabled = false")
 
 
 class ReplayDriver(Driver):
@@ -116,7 +112,8 @@ def _assert_same_run(daemon_log: dict, offline) -> None:
 def test_divergence_trips_offline_and_in_the_daemon_with_the_same_ramp(tmp_path, record_path,
                                                                        replay_backend):
     kobe = record_path(KOBE)
-    with paper_daemon(tmp_path, "exp", "paper-experiment.toml", (NO_PREFLIGHT,)) as daemon:
+    # the shipped pre-flight checks eq 27 (the bare table), which LM1 passes (13.7 dB)
+    with paper_daemon(tmp_path, "exp", "paper-experiment.toml") as daemon:
         _, config_path, _ = daemon
         summary = _run(config_path, str(kobe), "--scale", "0.1", "--controller", "nsbc",
                        "--model", "LM1")

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from nsbc_rt.config import SystemParams
+from nsbc_rt.drivers.sim.compiled_io import advance_io
 from nsbc_rt.drivers.sim.faults import FaultInjector
 from nsbc_rt.drivers.sim.layout import (
     R_ACTUATOR_FORCE,
@@ -48,7 +49,7 @@ from nsbc_rt.drivers.sim.layout import (
     RS_Z2,
     STOREY_REPORTS,
 )
-from nsbc_rt.drivers.sim.plant import Plant, advance_io
+from nsbc_rt.drivers.sim.plant import Plant
 from nsbc_rt.drivers.sim.settings import PlantConfig
 from nsbc_rt.errors import ConfigError
 from nsbc_rt.hardware.driver import (

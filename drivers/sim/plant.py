@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import carray, cfunc, njit
+from numba import njit
 from numba.extending import register_jitable
 
 from nsbc_rt.config import SystemParams
@@ -125,7 +125,6 @@ from nsbc_rt.hardware.driver import (
     MEASUREMENT_SIZE,
     STATUS_STROKE_LIMIT,
 )
-from nsbc_rt.rt.compiled_cycle import IO_SIGNATURE
 
 # --------------------------------------------------------------------------- the dynamics
 # The per-sample advance is written once, on a plain indexable sequence: a
@@ -431,38 +430,6 @@ def _advance_impl(buf, sample, drive):
 advance_numba = njit(cache=True, error_model="numpy")(_advance_impl)
 #: the plain-Python reference with the same signature (run it on a list of floats)
 advance_python = _advance_impl
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def advance_recording_numba(buf: np.ndarray, record: np.ndarray, sample: int,
-                            drive: float) -> None:
-    """:func:`advance_numba`, after storing sample ``sample`` in ``record`` if it has its row.
-
-    Row ``sample`` of ``record`` receives the drive u[k] in column 0 and the
-    report of sample k (measurement first, layout ``R_*``) after it, exactly
-    as ``SimPlantDriver.write`` records it; a record with fewer rows records
-    nothing more.  Real-time: no allocation.
-    """
-    if 0 <= sample < record.shape[0]:
-        out = _count(buf, P_OFF_OUT)
-        row = record[sample]
-        row[0] = drive
-        for i in range(record.shape[1] - 1):
-            row[1 + i] = buf[out + i]
-    advance_numba(buf, sample, drive)
-
-
-@cfunc(IO_SIGNATURE, cache=True, nogil=True, error_model="numpy")
-def advance_io(buffer, buffer_len, record, record_rows, record_cols, sample, drive):
-    """:func:`advance_recording_numba` as the executor's compiled I/O (C-callable).
-
-    The arguments are the addresses and shapes of the plant's buffer and of the
-    driver's recording (float64, C order); see
-    :data:`nsbc_rt.rt.compiled_cycle.IO_SIGNATURE`.  Real-time: no allocation.
-    """
-    advance_recording_numba(carray(buffer, (buffer_len,), dtype=np.float64),
-                            carray(record, (record_rows, record_cols), dtype=np.float64),
-                            sample, drive)
 
 
 KERNELS = ("numba", "python")

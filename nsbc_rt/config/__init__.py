@@ -57,6 +57,10 @@ OPEN_LOOP_MODE = "open_loop"
 
 
 # --------------------------------------------------------------------------- dataclasses
+#: the pure delay tau of the table when ``[system]`` does not give one [s] (the paper's)
+DEFAULT_DELAY_S = 0.004
+
+
 @dataclass(frozen=True)
 class Storey:
     """Linear (stick-state) parameters of one storey of the superstructure."""
@@ -108,7 +112,7 @@ class PhysicalModelSpec:
     system: SystemParams
     damping_scale: float = 1.0
     stiffness_scale: float = 1.0
-    delay_s: float = 0.004
+    delay_s: float = DEFAULT_DELAY_S
 
 
 @dataclass(frozen=True)
@@ -118,7 +122,7 @@ class TransferFunctionModelSpec:
     name: str
     num: tuple[float, ...]
     den: tuple[float, ...]
-    delay_s: float = 0.004
+    delay_s: float = DEFAULT_DELAY_S
 
 
 ModelSpec = PhysicalModelSpec | TransferFunctionModelSpec
@@ -142,6 +146,10 @@ class ControllerConfig:
     filter_band_hz: tuple[float, float] = (0.2, 20.0)
     filter_order: int = 2
     error_feedback_gain: float = 0.0
+
+
+#: how ``[reference] baseline`` removes a record's offset
+BASELINES = ("mean", "linear")
 
 
 @dataclass(frozen=True)
@@ -229,7 +237,7 @@ def _system(section: Section) -> SystemParams:
         table_mass_kg=section.positive("table_mass_kg"),
         table_damping_Ns_per_m=section.non_negative("table_damping_Ns_per_m"),
         table_stiffness_N_per_m=section.positive("table_stiffness_N_per_m"),
-        delay_s=section.number("delay_s", 0.004, check=lambda v: 0 < v < 1.0,
+        delay_s=section.number("delay_s", DEFAULT_DELAY_S, check=lambda v: 0 < v < 1.0,
                                what="> 0 s and < 1 s"),
         sliding_mass_kg=section.positive("sliding_mass_kg"),
         storeys=_storeys(section),
@@ -240,7 +248,7 @@ def _system(section: Section) -> SystemParams:
 
 def _model(name: str, section: Section, system: SystemParams | None) -> ModelSpec:
     kind = section.string("kind", "physical", choices=("physical", "transfer_function"))
-    delay = section.number("delay_s", system.delay_s if system else 0.004,
+    delay = section.number("delay_s", system.delay_s if system else DEFAULT_DELAY_S,
                            check=lambda v: 0 < v < 1.0, what="> 0 s and < 1 s")
     if kind == "transfer_function":
         num = section.numbers("num")
@@ -264,7 +272,7 @@ def _model(name: str, section: Section, system: SystemParams | None) -> ModelSpe
 
 
 def _reference(section: Section) -> ReferenceConfig:
-    window = section.raw("window_s", [0.0])
+    window = section.raw("window_s", [ReferenceConfig().window_s[0]])
     if not isinstance(window, list) or not 1 <= len(window) <= 2:
         raise section.error("window_s", "must be [start] or [start, end] in seconds")
     start = window[0]
@@ -274,14 +282,15 @@ def _reference(section: Section) -> ReferenceConfig:
     if end is not None and (isinstance(end, bool) or not isinstance(end, int | float)
                             or end <= start):
         raise section.error("window_s", f"end must be a number > start, not {end!r}")
+    d = ReferenceConfig()
     ref = ReferenceConfig(
         window_s=(float(start), None if end is None else float(end)),
-        taper_s=section.non_negative("taper_s", 0.5),
-        pad_before_s=section.non_negative("pad_before_s", 0.5),
-        pad_after_s=section.non_negative("pad_after_s", 3.0),
-        baseline=_choice(section, "baseline", "mean", ("mean", "linear")),
+        taper_s=section.non_negative("taper_s", d.taper_s),
+        pad_before_s=section.non_negative("pad_before_s", d.pad_before_s),
+        pad_after_s=section.non_negative("pad_after_s", d.pad_after_s),
+        baseline=_choice(section, "baseline", d.baseline, BASELINES),
         bandpass_hz=_corners(section),
-        bandpass_order=section.integer("bandpass_order", 4, minimum=1),
+        bandpass_order=section.integer("bandpass_order", d.bandpass_order, minimum=1),
         target_pga_mps2=(section.positive("target_pga_mps2", 1.0)
                          if "target_pga_mps2" in section.data else None),
     )
@@ -335,10 +344,11 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
     models_section.finish()
 
     ctl = top.sub("controller", {})
+    d = ControllerConfig()
     controller = ControllerConfig(
-        filter_band_hz=band(ctl, "filter_band_hz", (0.2, 20.0), nyquist),
-        filter_order=ctl.integer("filter_order", 2, minimum=1),
-        error_feedback_gain=ctl.number("error_feedback_gain", 0.0,
+        filter_band_hz=band(ctl, "filter_band_hz", d.filter_band_hz, nyquist),
+        filter_order=ctl.integer("filter_order", d.filter_order, minimum=1),
+        error_feedback_gain=ctl.number("error_feedback_gain", d.error_feedback_gain,
                                        check=lambda v: 0 <= v <= 1, what="in [0, 1]"),
     )
     ctl.finish()
@@ -349,7 +359,7 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
     reference = _reference(top.sub("reference", {}))
 
     met = top.sub("metrics", {})
-    metrics = MetricsConfig(band_hz=band(met, "band_hz", (0.1, 20.0), nyquist))
+    metrics = MetricsConfig(band_hz=band(met, "band_hz", MetricsConfig().band_hz, nyquist))
     met.finish()
 
     realtime = parse_realtime(top.sub("realtime", {}))

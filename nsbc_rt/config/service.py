@@ -78,19 +78,21 @@ class DaemonConfig:
 
 
 def parse_realtime(rt: Section) -> RealtimeConfig:
-    """Validate ``[realtime]``."""
-    cpu = rt.raw("cpu", -1)
+    """Validate ``[realtime]`` (defaults: :class:`RealtimeConfig`'s)."""
+    d = RealtimeConfig()
+    cpu = rt.raw("cpu", -1 if d.cpu is None else d.cpu)
     if isinstance(cpu, bool) or not isinstance(cpu, int) or cpu < -1:
         raise rt.error("cpu", f"must be a CPU number, or -1 for no pinning, not {cpu!r}")
     realtime = RealtimeConfig(
-        sched_fifo_priority=rt.integer("sched_fifo_priority", 80, minimum=0),
-        lock_memory=rt.boolean("lock_memory", True),
+        sched_fifo_priority=rt.integer("sched_fifo_priority", d.sched_fifo_priority,
+                                       minimum=0),
+        lock_memory=rt.boolean("lock_memory", d.lock_memory),
         cpu=None if cpu == -1 else cpu,
-        timer_slack_ns=rt.integer("timer_slack_ns", 1, minimum=0),
-        freeze_gc=rt.boolean("freeze_gc", True),
-        spin_ns=rt.integer("spin_ns", 20_000, minimum=0),
-        prewarm_ns=rt.integer("prewarm_ns", 80_000, minimum=0),
-        compiled_cycle=rt.boolean("compiled_cycle", True),
+        timer_slack_ns=rt.integer("timer_slack_ns", d.timer_slack_ns, minimum=0),
+        freeze_gc=rt.boolean("freeze_gc", d.freeze_gc),
+        spin_ns=rt.integer("spin_ns", d.spin_ns, minimum=0),
+        prewarm_ns=rt.integer("prewarm_ns", d.prewarm_ns, minimum=0),
+        compiled_cycle=rt.boolean("compiled_cycle", d.compiled_cycle),
     )
     if realtime.sched_fifo_priority > 99:
         raise rt.error("sched_fifo_priority", "must be 0 (off) or 1-99")
@@ -99,19 +101,20 @@ def parse_realtime(rt: Section) -> RealtimeConfig:
 
 
 def parse_daemon(dm: Section) -> DaemonConfig:
-    """Validate ``[daemon]``."""
-    rig = dm.string("rig", "rig1")
+    """Validate ``[daemon]`` (defaults: :class:`DaemonConfig`'s)."""
+    d = DaemonConfig()
+    rig = dm.string("rig", d.rig)
     if not rig or not all(c.isalnum() or c in "-_" for c in rig):
         raise dm.error("rig", f"must be letters, digits, '-' or '_', not {rig!r}")
     daemon = DaemonConfig(
         rig=rig,
-        zenoh=dm.string("zenoh", ""),
-        port=dm.integer("port", 7447, minimum=1),
-        allow_remote=dm.boolean("allow_remote", False),
-        run_dir=dm.string("run_dir", "runs"),
-        ring_seconds=dm.number("ring_seconds", 10.0, check=lambda v: 1 <= v <= 600,
+        zenoh=dm.string("zenoh", d.zenoh),
+        port=dm.integer("port", d.port, minimum=1),
+        allow_remote=dm.boolean("allow_remote", d.allow_remote),
+        run_dir=dm.string("run_dir", d.run_dir),
+        ring_seconds=dm.number("ring_seconds", d.ring_seconds, check=lambda v: 1 <= v <= 600,
                                what="between 1 and 600 s"),
-        shm_dir=dm.string("shm_dir", "/dev/shm"),
+        shm_dir=dm.string("shm_dir", d.shm_dir),
     )
     if daemon.port > 65535:
         raise dm.error("port", "must be <= 65535")
