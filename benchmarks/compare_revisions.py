@@ -17,7 +17,8 @@ ratio candidate / baseline (below 1: the candidate is faster).
 Run (as root, for the hard loop's SCHED_FIFO and mlockall)::
 
     python benchmarks/compare_revisions.py --baseline ../baseline [--candidate .]
-        [--rounds 3] [--loop-duration 30] [--json OUT]
+        [--rounds 3] [--loop-duration 30] [--benches controller_step,closed_loop,loop]
+        [--json OUT]
 """
 
 from __future__ import annotations
@@ -85,11 +86,18 @@ def main() -> int:
     parser.add_argument("--candidate", default=REPO, type=Path, help="default: this one")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--loop-duration", type=int, default=30, help="hard-loop run [s]")
+    parser.add_argument("--benches", default="controller_step,closed_loop,loop",
+                        help="which benchmarks, comma-separated (default: all three)")
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
     trees = {"baseline": args.baseline.resolve(), "candidate": args.candidate.resolve()}
-    benches = (controller_step, closed_loop,
-               lambda tree: hard_loop(tree, args.loop_duration))
+    known = {"controller_step": controller_step, "closed_loop": closed_loop,
+             "loop": lambda tree: hard_loop(tree, args.loop_duration)}
+    try:
+        benches = [known[name] for name in args.benches.split(",") if name]
+    except KeyError as exc:
+        raise SystemExit(f"--benches: unknown benchmark {exc} (known: {', '.join(known)})"
+                         ) from None
     samples: dict[str, dict[str, list[float]]] = {name: {} for name in trees}
     started = time.monotonic()
     for index in range(args.rounds):

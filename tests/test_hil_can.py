@@ -212,7 +212,7 @@ def test_hil_kobe_ibc_collapses(rig, kobe):
     _report("HIL IBC/LM1 80%", summary, offline, run["run_end"]["driver"])
     if summary["state"] == "FAULT":
         rig.cli("clear")
-    # NOTES.md 2: IBC/LM1 at 80 % ~ 22.6 %; the collapse, not the digit, is the point
+    # IBC/LM1 at 80 % gives ~ 22.6 % offline; the collapse, not the digit, is the point
     assert offline.S_f < 50
     assert summary["S_f"] < 50
     assert abs(summary["S_f"] - offline.S_f) <= 10

@@ -2,8 +2,8 @@
 
 References used below:
 
-* README of the shared records (``shared/records/README.md``): npts, dt, PGA and
-  its time for each real file, measured with independent scripts;
+* the record collection's README (beside the records, ``$NSBC_RECORDS``): npts, dt,
+  PGA and its time for each real file, measured with independent scripts;
 * the 2-column ``elcentro1940_ns_timeacc.dat`` (read with ``numpy.loadtxt``),
   which the README states holds exactly the Peknold file's values;
 * closed forms: the quintic rest correction solved with ``numpy.linalg.solve``;
@@ -38,7 +38,7 @@ from nsbc_rt.records.prepare import integrate_to_rest
 KOBE = "kobe1995_jma_ns.AT2"
 SF_BAND_HZ = MetricsConfig().band_hz  # the S_f band of the runs [Hz]
 
-# From shared/records/README.md, "Summary" table: npts, dt [s], |PGA| [g] (4 digits),
+# From the record collection's README, "Summary" table: npts, dt [s], |PGA| [g] (4 digits),
 # |PGA| [m/s^2] (3 digits), time of the peak [s], sign of the peak sample.
 README_AT2 = {
     KOBE: (7500, 0.020, 0.8342, 8.181, 8.52, -1),

@@ -1,6 +1,7 @@
 """Every shared record parses to the README's measured values; readers, detection, channels.
 
-Reference values: ``shared/records/README.md`` (summary table and per-file notes), measured
+Reference values: the record collection's README, beside the records in
+``$NSBC_RECORDS`` (summary table and per-file notes), measured
 there with independent throw-away scripts.  Each value is checked to the digit the README
 gives (``round(value, decimals) == expected``).
 """
@@ -18,7 +19,7 @@ from nsbc_rt.records.detect import detect_format
 GAL = 0.01  # m/s^2
 
 # (file, channel, format, npts, dt [s], unit of the README's peak [m/s^2], peak, decimals,
-#  time of the peak [s] or None, decimals of the time)   -- shared/records/README.md
+#  time of the peak [s] or None, decimals of the time)   -- the record collection's README
 README = [
     ("kobe1995_jma_ns.AT2", None, "peer-at2", 7500, 0.020, GRAVITY_MPS2, -0.8342, 4, 8.52, 2),
     ("elcentro1940_ns_ngawest2.AT2", None, "peer-at2", 5372, 0.010, GRAVITY_MPS2, 0.2808, 4,

@@ -23,7 +23,7 @@ from nsbc_rt.records.detect import detect_format
 
 SOURCE = "fuzzed.rec"
 FORMATS = record_formats()
-# one shared file per format, the seed of the mutation tests (shared/records/README.md)
+# one shared file per format, the seed of the mutation tests (the record collection's README)
 SEEDS = {
     "peer-at2": "elcentro1940_ns_peknold.AT2",
     "knet": "tohoku2011_knet_myg004.NS",

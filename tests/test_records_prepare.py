@@ -2,7 +2,7 @@
 
 References: the issue's acceptance numbers (resampling keeps S_f > 99.9 %, every shared
 record's displacement ends within 1 mm of zero), scipy (Butterworth responses), closed
-forms (SDOF resonance), and shared/records/README.md (D5-95 of Kobe, El Centro, Taft).
+forms (SDOF resonance), and the record collection's README (D5-95 of Kobe, El Centro, Taft).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Reader for PEER NGA ``.AT2`` acceleration files (units of g).
 
-Accepted layouts (all seen in real files, see ``shared/records/README.md``):
+Accepted layouts (all seen in real files of the shared record collection):
 
 * NGA-West2::
 
