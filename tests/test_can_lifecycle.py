@@ -98,7 +98,15 @@ def can_loop(tmp_path):
                 while time.monotonic() < end:
                     executor.run_once()
 
-            yield config, loop, gateway, send, cycles, events
+            def heard(timeout_s: float = 10.0) -> None:
+                """Cycle until the next gateway heartbeat has come in (a fresh one)."""
+                before = driver.statistics()["gateway_heartbeats"]
+                end = time.monotonic() + timeout_s
+                while driver.statistics()["gateway_heartbeats"] == before:
+                    assert time.monotonic() < end, "no gateway heartbeat"
+                    executor.run_once()
+
+            yield config, loop, gateway, send, cycles, heard, events
     finally:
         gateway.stop()
         control.close()
@@ -107,26 +115,30 @@ def can_loop(tmp_path):
 
 
 def test_arm_enables_the_gateway_and_disarm_and_the_run_end_disable_it(can_loop, tmp_path):
-    config, loop, gateway, send, cycles, events = can_loop
+    config, loop, gateway, send, cycles, heard, events = can_loop
     executor, driver = loop.executor, loop.executor.driver
     plan = tmp_path / "plan.npz"
     n = write_plan(plan, config, window_s=(0.0, 1.0), scale=0.5)
     cycles(0.3)                                   # synchronised; heartbeats both ways
     assert not gateway.enabled and driver.lifecycle is Lifecycle.INACTIVE
     assert send(Command.LOAD, str(plan))[0]
-    assert send(Command.ARM)[0] and driver.lifecycle is Lifecycle.ACTIVE
+    heard()                                       # the gateway is alive right now
+    assert send(Command.ARM) == (True, "armed") and driver.lifecycle is Lifecycle.ACTIVE
     cycles(0.05)
     assert gateway.enabled
     assert send(Command.DISARM)[0] and driver.lifecycle is Lifecycle.INACTIVE
     cycles(0.05)
     assert not gateway.enabled and gateway.gateway.output_m == 0.0
-    assert send(Command.ARM)[0] and send(Command.START, json.dumps({"run_id": 1}))[0]
-    moved = 0.0
+    heard()
+    assert send(Command.ARM) == (True, "armed")
+    assert send(Command.START, json.dumps({"run_id": 1}))[0]
+    moved = commanded = 0.0
     while executor.running:
         executor.run_once()
         moved = max(moved, abs(gateway.gateway.output_m))
+        commanded = max(commanded, abs(executor.last_drive))
     assert executor.state == State.IDLE and executor.k == n
-    assert moved > 1e-3                           # the gateway followed the run's drive
+    assert commanded > 1e-4 and moved > 0.5 * commanded   # the gateway followed the drive
     assert driver.lifecycle is Lifecycle.INACTIVE
     cycles(0.05)
     assert not gateway.enabled
@@ -135,7 +147,7 @@ def test_arm_enables_the_gateway_and_disarm_and_the_run_end_disable_it(can_loop,
 
 
 def test_a_silent_gateway_refuses_the_arm_with_its_reason(can_loop, tmp_path):
-    config, loop, gateway, send, cycles, events = can_loop
+    config, loop, gateway, send, cycles, _, events = can_loop
     plan = tmp_path / "plan.npz"
     write_plan(plan, config, window_s=(0.0, 1.0))
     cycles(0.3)

@@ -24,10 +24,12 @@ import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from importlib import metadata
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from nsbc_rt.errors import ConfigError, DriverError
-from nsbc_rt.hardware.driver import Driver
+
+if TYPE_CHECKING:  # the ABC (and numpy) is imported when a backend is, not to parse a config
+    from nsbc_rt.hardware.driver import Driver
 
 #: entry point group that lists driver backends (``name = "module:Class"``)
 ENTRY_POINT_GROUP = "nsbc_rt.drivers"
@@ -100,6 +102,8 @@ def register_backend(name: str, target: type[Driver] | str,
         If ``name`` is empty or a target is neither an object of the right kind
         nor a ``"module:attr"`` string.
     """
+    from nsbc_rt.hardware.driver import Driver
+
     if not isinstance(name, str) or not name:
         raise DriverError(f"backend name must be a non-empty string, not {name!r}")
     _check_target(name, target, "Class")
@@ -167,6 +171,8 @@ def backend_class(name: str) -> type[Driver]:
         module cannot be imported (chained ``from`` the cause), or it is not
         a Driver subclass.
     """
+    from nsbc_rt.hardware.driver import Driver
+
     cls = _lookup(name, _registered, ENTRY_POINT_GROUP, BUILTIN_BACKENDS)
     if cls is None:
         known = ", ".join(available_backends()) or "none"
