@@ -97,6 +97,24 @@ def fourier_similarity(reference: np.ndarray, measured: np.ndarray, sample_rate_
     return 100.0 / (1.0 + float(np.sum((amp_r - amp_y) ** 2)) / energy)
 
 
+def running_prefix(reference: np.ndarray, measured: np.ndarray,
+                   running: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The samples a run's S_t and S_f cover: RUNNING, up to the first non-finite one.
+
+    A run stopped by a non-finite reading (SENSOR_NAN) ends on it, so the metrics
+    cover the RUNNING samples before it.  ``running`` is the boolean mask of the
+    RUNNING samples; the two returned arrays may be empty.  The daemon's
+    ``report`` and ``simulate`` both use it.
+    """
+    reference = np.asarray(reference)[running]
+    measured = np.asarray(measured)[running]
+    finite = np.isfinite(reference) & np.isfinite(measured)
+    if not np.all(finite):
+        first = int(np.argmin(finite))
+        reference, measured = reference[:first], measured[:first]
+    return reference, measured
+
+
 def fourier_amplitude(signal: np.ndarray, sample_rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """One-sided Fourier amplitude spectrum for plots.
 

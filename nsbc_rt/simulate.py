@@ -16,7 +16,7 @@ import numpy as np
 
 from nsbc_rt.config import Config
 from nsbc_rt.control.design import ControllerDesign, design_from_config
-from nsbc_rt.metrics import fourier_similarity, time_similarity
+from nsbc_rt.metrics import fourier_similarity, running_prefix, time_similarity
 from nsbc_rt.records.prepare import PreparedReference
 from nsbc_rt.rt.controller import OUTPUT_NAMES, NsbcController
 from nsbc_rt.rt.offline import OfflineRun, run_offline
@@ -172,13 +172,7 @@ def simulate(config: Config, reference: PreparedReference, controller: str, mode
     run = closed_loop(design, reference, config, kernel, plant_overrides)
     rows = run.rows
     fs = config.sample_rate_hz
-    running = run.running
-    r_acc, table = rows["reference_accel"][running], rows["table_accel"][running]
-    # a run ended by a non-finite reading (SENSOR_NAN) ends on it: the metrics cover the
-    # RUNNING samples before the first non-finite one, as report does
-    finite = np.isfinite(r_acc) & np.isfinite(table)
-    if not np.all(finite):
-        r_acc, table = r_acc[:np.argmin(finite)], table[:np.argmin(finite)]
+    r_acc, table = running_prefix(rows["reference_accel"], rows["table_accel"], run.running)
     return RunResult(
         controller=controller,
         model=model,

@@ -65,7 +65,7 @@ def experiment_frf(tmp_path_factory) -> Path:
     ``[plant.table]`` effects) with :data:`EXPERIMENT_FRF_OPTIONS`; once per session.
     """
     from nsbc_rt.config import load_config
-    from nsbc_rt.sysid.frf import save_frf
+    from nsbc_rt.control.frf import save_frf
     from nsbc_rt.sysid.identify import IdentifyOptions, identify
 
     config = load_config(REPO_ROOT / "configs" / "paper-experiment.toml")

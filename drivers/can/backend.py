@@ -154,8 +154,6 @@ class CanDriver(Driver):
         self._run_base = np.zeros_like(self.counters)
         #: the controller heartbeat's NodeState: NODE_ENABLED while ACTIVE, else NODE_IDLE
         self.node_state = NODE_IDLE
-        self.activations = 0
-        self.deactivations = 0
         self._reset_state()
 
     def _on_configure(self) -> None:
@@ -496,7 +494,6 @@ class CanDriver(Driver):
             self.node_state = NODE_IDLE
             raise DriverError(f"cannot send the enable heartbeat to the table's CAN gateway "
                               f"({where}): the bus refuses to transmit")
-        self.activations += 1
 
     def _on_deactivate(self) -> None:
         """Disable the gateway: a zero drive frame, then the idle heartbeat.
@@ -505,7 +502,6 @@ class CanDriver(Driver):
         until the next activation.  Not per sample; two frames sent, no
         waiting; send errors are counted (``tx_errors``), never raised.
         """
-        enabled = self.node_state == NODE_ENABLED
         self.node_state = NODE_IDLE
         msg = self._drive_msg
         self._drive.pack_into(msg.data, 0.0, self._last16)
@@ -514,8 +510,6 @@ class CanDriver(Driver):
         except pycan.CanError:
             self.counters[C_TX_ERRORS] += 1
         self._heartbeat()
-        if enabled:  # not after a refused activation (the base class deactivates then too)
-            self.deactivations += 1
 
     def mark_run_start(self) -> None:
         """A run starts: :meth:`statistics` counts from here.  Not per sample."""
@@ -528,8 +522,8 @@ class CanDriver(Driver):
         the driver opened), the gateway's state, round-trip percentiles [us]."""
         counts = self.counters - self._run_base
         stats: dict[str, Any] = {name: int(counts[i]) for i, name in enumerate(COUNTERS)}
-        stats.update(gateway_state=int(self._gateway_state), node_state=int(self.node_state),
-                     activations=self.activations, deactivations=self.deactivations)
+        stats.update(super().statistics(), gateway_state=int(self._gateway_state),
+                     node_state=int(self.node_state))
         trips = self.round_trips_us(since_run_start=True)
         if trips.size:
             stats["round_trip_us"] = {"p50": float(np.percentile(trips, 50)),

@@ -16,9 +16,10 @@ are timed by default.  Without faults the reading is the plant's own array and
 nothing is added per sample.
 
 Lifecycle (:mod:`nsbc_rt.hardware.driver`): the plant is built at construction,
-so ``configure`` acquires nothing; ``activate`` and ``deactivate`` only count
-(``statistics()``): the simulated table has no amplifier to enable, and an
-armed table moves exactly as a disarmed one under the same drive.
+so ``configure`` acquires nothing, and ``activate`` and ``deactivate`` keep the
+hooks' defaults (the ABC counts them in ``statistics()``): the simulated table
+has no amplifier to enable, and an armed table moves exactly as a disarmed one
+under the same drive.
 """
 
 from __future__ import annotations
@@ -113,8 +114,6 @@ class SimPlantDriver(Driver):
             self._measurement = self.faults.out
         else:
             self._measurement = self.plant.measurement
-        self.activations = 0
-        self.deactivations = 0
 
     @classmethod
     def from_config(cls, config: Config, *, plant: PlantConfig | None = None,
@@ -195,24 +194,7 @@ class SimPlantDriver(Driver):
         if self.faults is not None:
             self.faults.mark_run_start(self.plant.sample_index)
 
-    # ------------------------------------------------------------------ lifecycle
-    def _on_activate(self) -> None:
-        """Count the activation; the simulated table has no amplifier to enable.
-
-        Nothing that changes the plant's numbers: a run is the same whether
-        or not the driver was activated.  Not per sample, no allocation.
-        """
-        self.activations += 1
-
-    def _on_deactivate(self) -> None:
-        """Count the deactivation (nothing else; see :meth:`_on_activate`)."""
-        self.deactivations += 1
-
     # ------------------------------------------------------------------ not per sample
-    def statistics(self) -> dict[str, int]:
-        """The lifecycle counters: ``activations`` and ``deactivations`` since construction."""
-        return {"activations": self.activations, "deactivations": self.deactivations}
-
     @property
     def sample_index(self) -> int:
         """k of the measurement that :meth:`read` returns."""

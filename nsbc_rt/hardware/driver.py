@@ -140,6 +140,9 @@ class Driver(abc.ABC):
                               f"not {sample_rate_hz!r}")
         self.sample_rate_hz = rate
         self._lifecycle = Lifecycle.UNCONFIGURED
+        #: completed activations and deactivations since construction [-]
+        self.activations = 0
+        self.deactivations = 0
         # shadow the per-sample methods until configured: zero cost once they are
         self.read = self._read_unavailable  # type: ignore[method-assign]
         self.write = self._write_unavailable  # type: ignore[method-assign]
@@ -261,6 +264,7 @@ class Driver(abc.ABC):
             self._safe_deactivate()
             raise DriverError(f"{type(self).__name__}: activation failed: {exc}") from exc
         self._lifecycle = Lifecycle.ACTIVE
+        self.activations += 1
 
     def deactivate(self) -> None:
         """ACTIVE -> INACTIVE: the table rests, the hardware is left commanded to zero.
@@ -274,6 +278,7 @@ class Driver(abc.ABC):
         if self._lifecycle is not Lifecycle.ACTIVE:
             return
         self._lifecycle = Lifecycle.INACTIVE
+        self.deactivations += 1
         self._safe_deactivate()
 
     def _safe_deactivate(self) -> None:
@@ -327,11 +332,12 @@ class Driver(abc.ABC):
         """
 
     def statistics(self) -> dict[str, Any]:
-        """The backend's counters (frames, gaps, errors...), for the run's log.
+        """The driver's counters, for the run's log: ``activations`` and
+        ``deactivations``; a backend adds its own (frames, gaps, errors...).
 
-        Not per sample: called at the end of a run.  The default has none.
+        Not per sample: called at the end of a run.
         """
-        return {}
+        return {"activations": self.activations, "deactivations": self.deactivations}
 
     def prewarm(self) -> None:  # noqa: B027 - optional hook, deliberately not abstract
         """Touch the code and data the next :meth:`write` uses, changing nothing.

@@ -15,7 +15,7 @@ import numpy as np
 
 from nsbc_rt.config import MetricsConfig, parse_config
 from nsbc_rt.errors import NsbcError
-from nsbc_rt.metrics import fourier_similarity, time_similarity
+from nsbc_rt.metrics import fourier_similarity, running_prefix, time_similarity
 from nsbc_rt.rt.states import State
 from nsbc_rt.service.mcap_read import LogReadError, read_run, run_parts
 
@@ -86,15 +86,9 @@ def report_run(paths: list[Path], plots_dir: str | Path | None = None) -> dict:
     running = run["state"] == State.RUNNING
     if not np.any(running):
         raise RunLogError(f"run {run['run_id']} has no RUNNING samples in its log")
-    reference = run["reference_accel"][running]
-    table = run["table_accel"][running]
-    # a run stopped by a non-finite reading (SENSOR_NAN) ends on it: the metrics cover
-    # the RUNNING samples before the first non-finite one
-    finite = np.isfinite(table) & np.isfinite(reference)
-    if not np.all(finite):
-        reference, table = reference[:np.argmin(finite)], table[:np.argmin(finite)]
-        if not table.size:
-            raise RunLogError(f"run {run['run_id']} has no finite RUNNING sample in its log")
+    reference, table = running_prefix(run["reference_accel"], run["table_accel"], running)
+    if not table.size:
+        raise RunLogError(f"run {run['run_id']} has no finite RUNNING sample in its log")
     summary = {
         "run_id": run["run_id"],
         "S_t": time_similarity(reference, table),

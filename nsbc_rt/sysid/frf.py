@@ -21,9 +21,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.signal
 
-from nsbc_rt.control.frf import Frf, FrfError, load_frf, save_frf
-
-__all__ = ["Frf", "FrfError", "estimate_frf", "load_frf", "save_frf"]
+from nsbc_rt.control.frf import Frf, FrfError
 
 
 def estimate_frf(drive_m: np.ndarray, table_disp_m: np.ndarray, sample_rate_hz: float, *,
