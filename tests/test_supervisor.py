@@ -128,7 +128,7 @@ def test_describe_flags():
     assert describe_flags(0) == []
     assert describe_flags(FAULT_DIVERGENCE | FAULT_DRIVE_STROKE) == ["DRIVE_STROKE",
                                                                     "DIVERGENCE"]
-    assert describe_flags(511) == list(FAULT_NAMES)
+    assert describe_flags((1 << len(FAULT_NAMES)) - 1) == list(FAULT_NAMES)
     assert RAMP_FATAL_MASK & FAULT_DRIVE_MASK == 0 and not RAMP_FATAL_MASK & FAULT_DIVERGENCE
 
 

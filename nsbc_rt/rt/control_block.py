@@ -22,7 +22,7 @@ import numpy as np
 from nsbc_rt.errors import NsbcError
 
 MAGIC = 0x4E5342434354524C  # "NSBCCTRL"
-VERSION = 2
+VERSION = 3
 #: bytes reserved for the status record (room for 64 int64 fields)
 RECORD_BYTES = 512
 TEXT_BYTES = 4096
@@ -46,6 +46,14 @@ CONTROL_FIELDS = (
     "trip_sample",      # ring sample count of the first trip [-]
     "resyncs",          # re-anchorings of the pacing after a command [-]
     "max_consecutive_overruns",  # the longest run of overruns seen [-]
+    # the priority channel: stop and abort bypass the command mailbox (see request_halt)
+    "stop_seq",         # bumped by whoever asks for a stop (daemon, estop) [-]
+    "abort_seq",        # bumped by whoever asks for an abort [-]
+    "stop_served",      # the newest stop_seq the loop has acted on [-]
+    "abort_served",     # the newest abort_seq the loop has acted on [-]
+    "daemon_pid",       # the daemon that owns this block [-]
+    "log_fault",        # the logger's write error (an errno, > 0), 0 while the log is well [-]
+    "stall_ns",         # the longest wake-up lateness seen in this run [ns]
 )
 #: the status record as a numpy structured dtype (int64 fields, padded to RECORD_BYTES)
 CONTROL_DTYPE = np.dtype({"names": list(CONTROL_FIELDS),
@@ -158,6 +166,23 @@ class ControlBlock:
     def answer(self) -> tuple[bool, str]:
         """The loop's answer to the newest acknowledged command: ``(ok, reply)``."""
         return bool(self._record["ack_ok"]), self._read_text(_REPLY)
+
+    def request_halt(self, abort: bool = False) -> int:
+        """Ask the loop to stop (ramp down) or abort, ahead of any pending command.
+
+        Bumps ``abort_seq`` or ``stop_seq``; the loop compares both with what
+        it served every cycle, before the command mailbox, so a command being
+        parsed, validated or written never delays them.  Returns the new
+        sequence number (see :meth:`halt_served`).  Not real-time.
+        """
+        field = "abort_seq" if abort else "stop_seq"
+        seq = int(self._record[field]) + 1
+        self._record[field] = seq
+        return seq
+
+    def halt_served(self, seq: int, abort: bool = False) -> bool:
+        """True once the loop has acted on halt request ``seq`` (of :meth:`request_halt`)."""
+        return int(self._record["abort_served" if abort else "stop_served"]) >= seq
 
     # ------------------------------------------------------------------ loop side
     def take(self) -> tuple[int, int, str]:

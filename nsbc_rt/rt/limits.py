@@ -26,10 +26,14 @@ FAULT_SENSOR_RANGE = 1 << 5     #: a sensor value is at or beyond its full-scale
 FAULT_OVERRUN = 1 << 6          #: K consecutive loop overruns
 FAULT_DIVERGENCE = 1 << 7       #: the controller is diverging (sigma or the drive)
 FAULT_SENSOR_STUCK = 1 << 8     #: the accelerometer repeats one value while the drive moves
+FAULT_STALL = 1 << 9            #: the loop woke more than max_late_periods late (a stall)
+FAULT_LOG = 1 << 10             #: the logger cannot write the run's log (disk full, I/O error)
+FAULT_DRIVER = 1 << 11          #: the driver reports a hardware fault (gateway, interlock)
 
 #: flag names by bit, lowest first (see :func:`describe_flags`)
 FAULT_NAMES = ("DRIVE_STROKE", "DRIVE_VELOCITY", "DRIVE_ACCEL", "SENSOR_TIMEOUT",
-               "SENSOR_NAN", "SENSOR_RANGE", "OVERRUN", "DIVERGENCE", "SENSOR_STUCK")
+               "SENSOR_NAN", "SENSOR_RANGE", "OVERRUN", "DIVERGENCE", "SENSOR_STUCK", "STALL",
+               "LOG_FAULT", "DRIVER_FAULT")
 #: flags about the command
 FAULT_DRIVE_MASK = FAULT_DRIVE_STROKE | FAULT_DRIVE_VELOCITY | FAULT_DRIVE_ACCEL
 #: flags that still mean something while ramping down (the ramp is the command
