@@ -43,6 +43,16 @@ class SupervisorLimits:
         the ramp never trips the drive checks).  Started at the drive velocity
         limit, a ramp runs on up to ``drive_velocity_mps^2 / (2 ramp_accel_mps2)``
         (0.09 m by default) before it turns back.
+    abort_velocity_mps, abort_accel_mps2
+        Bounds of the ramp an ``abort`` takes [m/s, m/s^2]: the fastest safe
+        stop, at least the stop ramp's bounds and at most the drive limits.
+    max_late_periods
+        A wake-up more than this many periods late is a ``STALL`` fault at once
+        [-]; the missed samples are skipped, never run back to back.
+    on_log_fault
+        What a run does when its log cannot be written (disk full, I/O error):
+        ``"stop"`` ramps down at once (``LOG_FAULT``), ``"continue"`` plays on
+        and ends in FAULT.
     divergence_enabled
         Run the divergence detector (rules 1-3 of :mod:`nsbc_rt.rt.supervisor`).
     divergence_window_s
@@ -77,6 +87,10 @@ class SupervisorLimits:
     max_consecutive_overruns: int = 20
     ramp_velocity_mps: float = 0.25
     ramp_accel_mps2: float = 50.0
+    abort_velocity_mps: float = 0.5
+    abort_accel_mps2: float = 200.0
+    max_late_periods: int = 5
+    on_log_fault: str = "stop"
     divergence_enabled: bool = True
     divergence_window_s: float = 0.1
     divergence_release_s: float = 2.0
@@ -93,7 +107,9 @@ class SupervisorLimits:
 
 #: the fields validated as integers >= 1 (the others: numbers > 0, or booleans)
 _INTEGER_KEYS = ("sensor_timeout_samples", "max_consecutive_overruns", "growth_windows",
-                 "sensor_stuck_samples")
+                 "sensor_stuck_samples", "max_late_periods")
+#: the fields that take one of a few words
+_CHOICES = {"on_log_fault": ("stop", "continue")}
 
 
 def limits_from_mapping(data: Mapping, file: str, key: str = "safety") -> SupervisorLimits:
@@ -134,7 +150,11 @@ def limits_from_mapping(data: Mapping, file: str, key: str = "safety") -> Superv
         if default is None and value is None:  # optional and not given
             values[name] = None
             continue
-        if isinstance(default, bool):
+        if name in _CHOICES:
+            if value not in _CHOICES[name]:
+                raise error(name, f"must be one of {', '.join(map(repr, _CHOICES[name]))}, "
+                                  f"not {value!r}")
+        elif isinstance(default, bool):
             if not isinstance(value, bool):
                 raise error(name, f"must be true or false, not {value!r}")
         elif name in _INTEGER_KEYS:
@@ -152,7 +172,14 @@ def limits_from_mapping(data: Mapping, file: str, key: str = "safety") -> Superv
     if values["growth_factor"] <= 1.0:
         raise error("growth_factor", f"must be > 1, not {values['growth_factor']!r}")
     for ramp, drive in (("ramp_velocity_mps", "drive_velocity_mps"),
-                        ("ramp_accel_mps2", "drive_accel_mps2")):
+                        ("ramp_accel_mps2", "drive_accel_mps2"),
+                        ("abort_velocity_mps", "drive_velocity_mps"),
+                        ("abort_accel_mps2", "drive_accel_mps2")):
         if values[ramp] > values[drive]:
             raise error(ramp, f"must be <= {drive} ({values[drive]}), not {values[ramp]!r}")
+    for abort, ramp in (("abort_velocity_mps", "ramp_velocity_mps"),
+                        ("abort_accel_mps2", "ramp_accel_mps2")):
+        if values[abort] < values[ramp]:
+            raise error(abort, f"must be >= {ramp} ({values[ramp]}): an abort stops at least "
+                               f"as fast as a stop, not {values[abort]!r}")
     return SupervisorLimits(**values)

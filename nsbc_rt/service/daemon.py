@@ -153,7 +153,7 @@ class Daemon:
                     "--band", band_arg(self.config.metrics.band_hz)]
         else:
             args = [python, "-m", "nsbc_rt.service.mcap_log", *common, "--out",
-                    str(self.run_dir)]
+                    str(self.run_dir), "--control", str(self.paths.control)]
         return args
 
     def _spawn(self, name: str) -> subprocess.Popen:

@@ -433,6 +433,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples", required=True, help="sample ring file")
     parser.add_argument("--events", required=True, help="event ring file")
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--control", default=None,
+                        help="control block file: the logger reports write errors in log_fault")
     parser.add_argument("--block-size", type=int, default=50, help="samples per message")
     parser.add_argument("--decimated-hz", type=float, default=100.0)
     parser.add_argument("--chunk-kib", type=int, default=256)
