@@ -12,10 +12,10 @@ import json
 import os
 import sys
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from nsbc_rt import __version__
+from nsbc_rt.commands import client as client_commands
 from nsbc_rt.errors import ConfigError, NsbcError
 
 DEFAULT_CONFIG = "configs/paper-sim.toml"
@@ -31,6 +31,20 @@ def _scales(text: str) -> list[float]:
     if not scales or any(not 0 < s <= 10 for s in scales):
         raise argparse.ArgumentTypeError(f"--scale values must lie in (0, 10], not {text!r}")
     return scales
+
+
+def _scale(text: str) -> float:
+    """One scale factor in (0, MAX_SCALE] (``load``/``run --scale``): finite, > 0."""
+    from nsbc_rt.config.constants import MAX_SCALE
+
+    try:
+        scale = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--scale must be a number, not {text!r}") from None
+    if not 0 < scale <= MAX_SCALE:  # NaN fails too; a negative scale inverts the record
+        raise argparse.ArgumentTypeError(
+            f"--scale must lie in (0, {MAX_SCALE:g}], not {text!r}")
+    return scale
 
 
 def _sweep_scales(text: str) -> tuple[float, float, float]:
@@ -141,6 +155,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             results.append(_run_case(job))
             progress.update()
     else:
+        from concurrent.futures import ProcessPoolExecutor
+
         with ProcessPoolExecutor(max_workers=workers) as pool:
             for summary in pool.map(_run_case, jobs):
                 results.append(summary)
@@ -280,23 +296,17 @@ def cmd_canbus(args: argparse.Namespace) -> int:
     return run_broker(args.channel, args.bitrate, args.quiet, args.priority)
 
 
-def cmd_command(args: argparse.Namespace) -> int:
-    """``load``, ``arm``, ``start``, ``stop``, ``abort``, ``clear``, ``status``..."""
+def cmd_load(args: argparse.Namespace) -> int:
+    """``load``: the record is read, prepared and checked, then sent to the daemon.
+
+    The other client commands (``arm``, ``start``, ``stop``, ``abort``, ``status`` ...)
+    live in :mod:`nsbc_rt.commands.client`.
+    """
     from nsbc_rt.config import load_config
 
     config = load_config(args.config)
-    # the record is read, prepared and checked before the daemon is contacted
-    payload = _load_payload(args, config) if args.command == "load" else b""
-    config, client = _client(args, config)
-    with client:
-        reply = client.request(args.command, payload)
-    if getattr(args, "json", False):
-        print(json.dumps(reply))
-    else:
-        message = reply.get("message")
-        print(f"{args.command}: {message} (state {reply.get('state')})" if message
-              else json.dumps(reply, indent=2))
-    return 0
+    payload = _load_payload(args, config)  # refused here, before the daemon is contacted
+    return client_commands.send(args, config.daemon, payload)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -372,14 +382,30 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------- parser
+def _top_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
+    """``nsbc-rt`` with its own options and no subcommands yet: ``(parser, subparsers)``."""
+    parser = argparse.ArgumentParser(
+        prog="nsbc-rt", description="Nonlinear Signal-Based Control for shake tables")
+    parser.add_argument("--version", action="version", version=f"nsbc-rt {__version__}")
+    return parser, parser.add_subparsers(dest="command", required=True)
+
+
+def build_client_parser() -> argparse.ArgumentParser:
+    """The parser of the client commands alone (:data:`nsbc_rt.commands.client.NAMES`).
+
+    The same subcommands as in :func:`build_parser`, without the others, whose
+    options import the numerical stack (the record formats).
+    """
+    parser, sub = _top_parser()
+    client_commands.add_parsers(sub, DEFAULT_CONFIG)
+    return parser
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``nsbc-rt``."""
     from nsbc_rt.records.commands import add_read_options, add_record_parser
 
-    parser = argparse.ArgumentParser(
-        prog="nsbc-rt", description="Nonlinear Signal-Based Control for shake tables")
-    parser.add_argument("--version", action="version", version=f"nsbc-rt {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser, sub = _top_parser()
 
     sim = sub.add_parser("simulate", help="closed-loop simulation on the simulated plant",
                          description="Closed-loop simulation of each controller/model case "
@@ -442,26 +468,19 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "built-in SYNTHETIC ground motion)")
         p.add_argument("--format", help="force the record format (default: detect)")
         add_read_options(p, with_format=False)
-        p.add_argument("--scale", type=float, default=1.0, help="scale factor, e.g. 0.8")
+        p.add_argument("--scale", type=_scale, default=1.0,
+                       help="scale factor in (0, 10], e.g. 0.8")
         p.add_argument("--controller", type=_controller,
                        help="controller mode, ibc or nsbc (default: the config's first nsbc "
                             "case)")
         p.add_argument("--model", help="linear model (default: the config's first nsbc case)")
 
-    for name, text in (("load", "parse, prepare and check a record; send it to the daemon"),
-                       ("arm", "arm the loaded run"), ("disarm", "disarm"),
-                       ("unload", "drop the loaded reference"), ("start", "start the run"),
-                       ("stop", "stop: ramp the table down"),
-                       ("abort", "abort: ramp the table down now"),
-                       ("clear", "clear a FAULT"), ("status", "state and counters")):
-        cmd = sub.add_parser(name, help=text, description=text)
-        cmd.add_argument("--config", default=DEFAULT_CONFIG, help="TOML config file")
-        cmd.add_argument("--json", action="store_true", help="print the reply as JSON")
-        cmd.add_argument("--wait", type=float, default=0.0, metavar="S",
-                         help="wait up to S seconds for the daemon to come up")
-        if name == "load":
-            record_options(cmd)
-        cmd.set_defaults(func=cmd_command)
+    load = client_commands.add_request_parser(
+        sub, "load", "parse, prepare and check a record; send it to the daemon",
+        DEFAULT_CONFIG, config_help="TOML config file")
+    record_options(load)
+    load.set_defaults(func=cmd_load)
+    client_commands.add_parsers(sub, DEFAULT_CONFIG)
 
     run = sub.add_parser("run", help="load, arm, start and wait for a record",
                          description="Play a record through the daemon and report it.")
@@ -495,12 +514,21 @@ def build_parser() -> argparse.ArgumentParser:
     from nsbc_rt.commands.identify import add_parser as add_identify
 
     add_identify(sub, DEFAULT_CONFIG)
+    from nsbc_rt.commands.log import add_parser as add_log
+    add_log(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``nsbc-rt`` console script."""
-    parser = build_parser()
+    """Entry point of the ``nsbc-rt`` console script.
+
+    A command line that starts with a client command (or ``--version``) is parsed
+    by :func:`build_client_parser`, which imports no numpy: ``nsbc-rt abort``
+    reaches the daemon a fraction of a second after it is typed.
+    """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    fast = bool(argv) and (argv[0] in client_commands.NAMES or argv[0] == "--version")
+    parser = build_client_parser() if fast else build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

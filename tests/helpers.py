@@ -8,6 +8,32 @@ import sys
 from pathlib import Path
 
 
+@contextlib.contextmanager
+def tmpfs(mount: Path, size: str = "3m"):
+    """A tmpfs of ``size`` mounted at ``mount`` (created), unmounted afterwards.
+
+    Skips without the right to mount (fails under CI=true, where the tests run as root).
+    """
+    import os
+    import subprocess
+
+    import pytest
+
+    mount.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0750", "tmpfs",
+                           str(mount)], capture_output=True, text=True)
+    if done.returncode != 0:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"cannot mount a tmpfs: {done.stderr.strip()}")
+        pytest.skip(f"cannot mount a tmpfs (not root?): {done.stderr.strip()}")
+    try:
+        yield mount
+    finally:
+        if subprocess.run(["umount", str(mount)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(mount)], check=True)
+    assert not os.path.ismount(mount)
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free right now."""
     with socket.socket() as sock:

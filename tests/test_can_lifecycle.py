@@ -27,6 +27,7 @@ from nsbc_rt.drivers.sim.plant import Plant
 from nsbc_rt.hardware.driver import Lifecycle
 from nsbc_rt.hardware.registry import open_driver
 from nsbc_rt.rt import control_block as cb
+from nsbc_rt.rt.limits import describe_flags
 from nsbc_rt.rt.ring import EventRing, SampleRing
 from nsbc_rt.rt.states import Command, State
 from nsbc_rt.service.hardloop import HardLoop
@@ -86,6 +87,7 @@ def can_loop(tmp_path):
     try:
         with open_driver("can", config) as driver:
             loop = HardLoop(config, driver, samples, events, control)
+            loop.warm_up()  # as the hard-loop process does: no compilation inside a run
             executor = loop.executor
 
             def send(code: Command, argument: str = "") -> tuple[bool, str]:
@@ -160,3 +162,29 @@ def test_a_silent_gateway_refuses_the_arm_with_its_reason(can_loop, tmp_path):
     assert loop.executor.driver.lifecycle is Lifecycle.INACTIVE
     refused = [json.loads(m) for m in events.read(0)[0]]
     assert any(e["type"] == "refused" and "silent" in e["reason"] for e in refused)
+
+
+def test_a_loop_silent_past_the_gateway_watchdog_stalls_and_the_gateway_holds_zero(
+        can_loop, tmp_path):
+    """The loop is stalled for 0.6 s mid-run: it trips STALL on its own at the first
+    reading after, and the gateway's watchdog (250 ms) has taken its output to zero."""
+    config, loop, gateway, send, cycles, heard, events = can_loop
+    executor = loop.executor
+    plan = tmp_path / "plan.npz"
+    write_plan(plan, config, window_s=(0.0, 3.0), scale=0.5)
+    cycles(0.3)
+    assert send(Command.LOAD, str(plan))[0]
+    heard()
+    assert send(Command.ARM)[0] and send(Command.START, json.dumps({"run_id": 1}))[0]
+    while executor.k < 200:
+        executor.run_once()
+    time.sleep(0.6)
+    executor.run_once()
+    assert executor.state == State.RAMP_DOWN
+    assert describe_flags(executor.fault_flags) == ["STALL"]
+    while executor.running:
+        executor.run_once()
+    assert executor.state == State.FAULT
+    assert gateway.gateway.statistics()["watchdog_trips"] >= 1
+    cycles(0.3)
+    assert gateway.gateway.output_m == 0.0

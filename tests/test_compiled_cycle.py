@@ -43,7 +43,7 @@ def _assert_same(plain: tuple, compiled: tuple) -> None:
     assert rows_p.keys() == rows_c.keys()
     assert rows_p["sample"].size == rows_c["sample"].size
     for name in rows_p:
-        if name == "compute_us":
+        if name in ("compute_us", "cycle_start_s"):  # wall-clock facts, not the run
             continue
         np.testing.assert_array_equal(rows_c[name], rows_p[name], err_msg=name)
     assert ([{k: e.get(k) for k in _EVENT_KEYS} for e in events_c]
@@ -160,7 +160,7 @@ def test_an_offline_run_is_the_same_compiled_or_not_recording_included():
                    for compiled in (True, False))
     assert fast.rows.keys() == plain.rows.keys() and fast.rows["sample"].size > 10_000
     for name in fast.rows:
-        if name != "compute_us":
+        if name not in ("compute_us", "cycle_start_s"):
             np.testing.assert_array_equal(fast.rows[name], plain.rows[name], err_msg=name)
     assert fast.plant.keys() == plain.plant.keys()
     for name in fast.plant:

@@ -111,7 +111,7 @@ def test_prewarm_changes_nothing(tmp_path):
     warm, events_warm = run_hard_loop(tmp_path / "warm", config, scale=0.8, prewarm=True)
     assert plain.keys() == warm.keys()
     for name in plain:
-        if name == "compute_us":
+        if name in ("compute_us", "cycle_start_s"):  # wall-clock facts, not the run
             continue
         np.testing.assert_array_equal(plain[name], warm[name], err_msg=name)
     assert [e["type"] for e in events_plain] == [e["type"] for e in events_warm]

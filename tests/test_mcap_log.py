@@ -504,3 +504,33 @@ def test_sigterm_mid_run_then_restart_continues_in_part2(producer, tmp_path):
     assert len(read_blocks(mr.run_parts(out / "run_000021.mcap"))) == prod.k == 3000
     np.testing.assert_array_equal(run["sample"], np.arange(3000))
     assert run["complete"] and run["dropped"] == 0
+
+
+def test_chunks_close_at_max_chunk_age_and_the_part_is_synced(producer, tmp_path,
+                                                              monkeypatch):
+    """Time-bounded chunks (what a killed logger or a power cut loses) and fdatasync."""
+    from nsbc_rt.service import mcap_part
+
+    synced: list[float] = []
+    real_sync = os.fdatasync
+
+    def sync(fd: int) -> None:
+        synced.append(time.monotonic())
+        real_sync(fd)
+
+    monkeypatch.setattr(mcap_part.os, "fdatasync", sync)
+    out = tmp_path / "logs"
+    prod = producer(fs=1000.0)
+    stop_event, thread, _ = run_in_thread(prod, out, max_chunk_age_s=0.2, sync_s=0.5)
+    prod.start_run(31)
+    prod.push_realtime(2.0)
+    prod.end_run()
+    wait_complete(out / "run_000031.mcap")
+    stop_event.set()
+    thread.join(10)
+    with open(out / "run_000031.mcap", "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    # 1 kHz fills a 256 KiB chunk in 1.8 s: by size alone, 2 s would make 2 chunks
+    spans = np.diff(sorted(c.message_start_time for c in chunks)) / 1e9  # sample time
+    assert len(chunks) >= 5 and spans.max() < 0.8, spans
+    assert 2 <= len(synced) <= 5 and np.diff(synced).min() >= 0.5 - 0.05

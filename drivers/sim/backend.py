@@ -15,6 +15,12 @@ reading ``read`` returns, never on the simulated table; the hard loop calls
 are timed by default.  Without faults the reading is the plant's own array and
 nothing is added per sample.
 
+The sensor noise restarts at each run start too (:meth:`Plant.restart_noise
+<nsbc_rt.drivers.sim.plant.Plant.restart_noise>`): from the run's sample 1 on, a run
+sees the same noise sample by sample however long the plant idled (zero drive, at
+rest) before it.  The reading of the run's sample 0, delivered before the start,
+keeps the idle noise.
+
 Lifecycle (:mod:`nsbc_rt.hardware.driver`): the plant is built at construction,
 so ``configure`` acquires nothing, and ``activate`` and ``deactivate`` keep the
 hooks' defaults (the ABC counts them in ``statistics()``): the simulated table
@@ -185,14 +191,22 @@ class SimPlantDriver(Driver):
         self._last_drive = float(last_drive_m)
 
     def mark_run_start(self) -> None:
-        """A run starts at the current sample: time the faults from here (if any).
+        """A run starts at the current sample: restart the noise, time the faults from here.
 
-        With ``[plant.faults] time_base = "run"`` every fault is (re-)armed
-        relative to this sample; see :mod:`nsbc_rt.drivers.sim.faults`.  Not per sample;
-        no allocation beyond Python floats.
+        The plant's noise origin becomes this sample (:meth:`Plant.restart_noise
+        <nsbc_rt.drivers.sim.plant.Plant.restart_noise>`): the run's samples 0, 1, ...
+        carry the noise of a freshly reset plant's samples 0, 1, ..., whatever sample
+        the run starts at; the reading of sample 0 is delivered again with it (read
+        it after this call).  With ``[plant.faults] time_base = "run"`` every fault is
+        (re-)armed relative to this sample (none is active at it, so the new reading
+        passes through); see :mod:`nsbc_rt.drivers.sim.faults`.  Not per sample: a few
+        microseconds, no allocation beyond Python objects.
         """
+        self.plant.restart_noise()
         if self.faults is not None:
             self.faults.mark_run_start(self.plant.sample_index)
+            if self.faults.faults.time_base == "run":
+                self.faults.out[:] = self.plant.measurement
 
     # ------------------------------------------------------------------ not per sample
     @property

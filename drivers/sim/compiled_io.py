@@ -27,10 +27,13 @@ def advance_io(buffer, buffer_len, record, record_rows, record_cols, sample, dri
     Row ``sample`` of the recording receives the drive u[k] in column 0 and the
     report of sample k (measurement first, layout ``R_*``) after it, as
     ``write`` records it (a recording with fewer rows records nothing more);
-    then the plant advances to (k + 1) T.  The arguments are the addresses and
-    shapes of the plant's buffer and of the recording (float64, C order); see
-    :data:`nsbc_rt.rt.compiled_cycle.IO_SIGNATURE`.  The recording and the
-    plant's step are compiled into this one function.  Real-time: no allocation.
+    then the plant advances to (k + 1) T.  The new reading's noise is counted from
+    the noise origin in the buffer (``XB_NOISE_BASE``), as in ``Plant.advance``; the
+    noise block is refilled on the Python side, between compiled stretches (see
+    ``Plant.compiled_budget``).  The arguments are the addresses and shapes of the
+    plant's buffer and of the recording (float64, C order); see
+    :data:`nsbc_rt.rt.compiled_cycle.IO_SIGNATURE`.  The recording and the plant's step
+    are compiled into this one function.  Real-time: no allocation.
     """
     buf = carray(buffer, (buffer_len,), dtype=np.float64)
     if 0 <= sample < record_rows:

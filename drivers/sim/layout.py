@@ -84,7 +84,8 @@ STOREY_STATES = 4
 # after the n_state integrated states: bookkeeping
 XB_STROKE_HITS = 0        # number of end-stop impacts [-]
 XB_IN_CONTACT = 1         # 1.0 while the table is held at an end stop
-BOOK_STATES = 2
+XB_NOISE_BASE = 2         # k_n: the sample whose reading took noise row 0 [samples]
+BOOK_STATES = 3
 
 # --------------------------------------------------------------------------- report layout
 # report[0:MEASUREMENT_SIZE] is the measurement (layout MEAS_* of nsbc_rt.hardware.driver)
@@ -106,7 +107,10 @@ RS_Z1 = 2                                   # [m]
 RS_Z2 = 3                                   # [m]
 STOREY_REPORTS = 4
 
-#: rows of sensor noise generated per block (refilled in place)
+#: rows of sensor noise generated per block (refilled in place).  The reading of sample
+#: k takes row (k - k_n) % NOISE_ROWS, k_n at ``XB_NOISE_BASE`` (0 after a reset, the
+#: run's sample 0 after ``Plant.restart_noise``); every NOISE_ROWS samples from k_n a
+#: new block is drawn, so the noise follows k - k_n, not k
 NOISE_ROWS = 256
 
 

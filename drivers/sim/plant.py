@@ -104,6 +104,7 @@ from nsbc_rt.drivers.sim.layout import (
     X_TABLE_DISP,
     X_TABLE_VEL,
     XB_IN_CONTACT,
+    XB_NOISE_BASE,
     XB_STROKE_HITS,
     XS_DRIFT,
     XS_DRIFT_VEL,
@@ -230,7 +231,10 @@ def _advance_impl(buf, sample, drive):
     actuator mode the table responds to q (q'' = omega_a^2 (u - q) - 2
     zeta_a(F) omega_a q') in place of u, and the bearing force
     -F_b tanh(v0/v_b) acts on the table in both modes.  The measurement at (sample + 1) T is the
-    right limit: one more mode decision and derivative, no step.
+    right limit: one more mode decision and derivative, no step.  Its sensor noise is
+    row ``(sample + 1 - k_n) % NOISE_ROWS`` of the noise section, k_n the noise origin
+    (bookkeeping ``XB_NOISE_BASE``): the noise follows the samples since k_n, not the
+    absolute sample.
 
     Real-time: pure arithmetic on the preallocated buffer, no allocation.
     """
@@ -400,7 +404,8 @@ def _advance_impl(buf, sample, drive):
     in_contact = buf[st + n_state + XB_IN_CONTACT] != 0.0
     if in_contact and table_accel * table_disp > 0.0:
         table_accel = 0.0  # held by the end stop
-    row = _count(buf, P_OFF_NOISE) + 2 * (measured % _count(buf, P_NOISE_ROWS))
+    noise_origin = int(buf[st + n_state + XB_NOISE_BASE])   # k_n
+    row = _count(buf, P_OFF_NOISE) + 2 * ((measured - noise_origin) % _count(buf, P_NOISE_ROWS))
     buf[ot + MEAS_TABLE_ACCEL] = table_accel + buf[P_ACCEL_NOISE] * buf[row]
     buf[ot + MEAS_TABLE_DISP] = table_disp + buf[P_DISP_NOISE] * buf[row + 1]
     buf[ot + MEAS_SAMPLE] = float(measured)
@@ -460,6 +465,17 @@ class Plant:
     sample_index
         k of the current sample (t = kT).
 
+    Notes
+    -----
+    Sensor noise: white, ``accel_noise_rms_mps2`` [m/s^2] and ``disp_noise_rms_m`` [m]
+    rms, from ``numpy.random.default_rng(seed)`` in blocks of ``NOISE_ROWS`` rows of
+    (acceleration, displacement).  It is counted from a noise origin k_n: the reading of
+    sample k_n + j takes the noise a plant reset at sample 0 gives its sample j (block
+    j // NOISE_ROWS, row j % NOISE_ROWS).  k_n is 0 after :meth:`reset`, and
+    :meth:`restart_noise` sets it to the current sample (the driver does at each run
+    start), so a run's noise does not depend on how many samples the plant idled
+    before it.
+
     Raises
     ------
     ConfigError
@@ -495,7 +511,12 @@ class Plant:
         self._python = kernel == "python"
         self._list: list[float] = []
         self.sample_index = 0
-        self._rng = np.random.default_rng(plant.seed)
+        # the generator once reseeded and its first block drawn, for restart_noise()
+        rng = np.random.default_rng(plant.seed)
+        self._first_noise = rng.standard_normal(2 * NOISE_ROWS)
+        self._after_first_noise = rng.bit_generator.state
+        self._noise_origin_index = self._state_slice.start + self.n_state + XB_NOISE_BASE
+        self._rng = rng
         if not self._python:  # compile (or load from cache) before the first sample
             advance_numba(self._buf.copy(), 0, 0.0)
         self.reset()
@@ -515,11 +536,12 @@ class Plant:
     def reset(self) -> None:
         """Return to rest at sample 0, clear the drive history and reseed the noise.
 
-        Not real-time.
+        The noise origin k_n is sample 0.  Not real-time.
         """
         self._rng = np.random.default_rng(self.config.seed)
-        self._buf[self._n_params:] = 0.0
+        self._buf[self._n_params:] = 0.0      # the noise origin k_n (XB_NOISE_BASE) too
         self.sample_index = 0
+        self._noise_origin = 0
         self._prefilled_for = -1  # the sample whose noise refill compiled_budget() did
         self._rng.standard_normal(out=self._noise)
         if self._python:
@@ -528,6 +550,40 @@ class Plant:
             self._copy_report()
         else:
             advance_numba(self._buf, -1, 0.0)
+
+    def restart_noise(self) -> None:
+        """Make the current sample k the noise origin: reseed the noise as :meth:`reset` does.
+
+        The readings of samples k + j, j >= 0, then carry the noise that a plant
+        reset at sample 0 gives its sample j, whatever k is; the state and the drive
+        history are untouched.  The reading of sample k is delivered again (its true
+        values plus row 0 of the new noise), so a run that reads it after this call
+        starts from the same reading however long the table idled.  Not per sample,
+        but quick enough inside the paced loop: the generator's state after its
+        first block, saved at construction, is restored (no new generator) and
+        that block copied back, about 3 us.
+        """
+        sample = self.sample_index
+        self._rng.bit_generator.state = self._after_first_noise
+        np.copyto(self._noise, self._first_noise)
+        self._buf[self._noise_origin_index] = float(sample)
+        if self._python:
+            self._list[self._noise_origin_index] = float(sample)
+            self._list[self._noise_slice] = self._noise.tolist()
+        self._noise_origin = sample
+        self._prefilled_for = -1
+        report, buf = self.report, self._buf
+        report[MEAS_TABLE_ACCEL] = report[R_TABLE_ACCEL_TRUE] + buf[P_ACCEL_NOISE] * self._noise[0]
+        report[MEAS_TABLE_DISP] = report[R_TABLE_DISP_TRUE] + buf[P_DISP_NOISE] * self._noise[1]
+        if self._python:
+            first = self._report_slice.start
+            for field in (MEAS_TABLE_ACCEL, MEAS_TABLE_DISP):
+                self._list[first + field] = float(report[field])
+
+    @property
+    def noise_origin(self) -> int:
+        """k_n [samples]: the sample whose reading took row 0 of the first noise block."""
+        return self._noise_origin
 
     def _copy_report(self) -> None:
         buf, values = self._buf, self._list
@@ -548,17 +604,19 @@ class Plant:
         """Samples :func:`advance_numba` may step from now on its own.
 
         If the next sample is one that refills the noise block (every
-        ``NOISE_ROWS``), the refill is done here first, as :meth:`advance`
-        would do it (same values, same order); then the budget runs to the
-        next refill.  Not per sample: between compiled stretches.
+        ``NOISE_ROWS`` from the noise origin :attr:`noise_origin`), the refill is
+        done here first, as :meth:`advance` would do it (same values, same order);
+        then the budget runs to the next refill.  Not per sample: between compiled
+        stretches.
         """
         sample = self.sample_index
-        if (sample + 1) % NOISE_ROWS == 0:
+        since = sample - self._noise_origin
+        if (since + 1) % NOISE_ROWS == 0:
             if self._prefilled_for != sample:
                 self._refill_noise()
                 self._prefilled_for = sample
             return NOISE_ROWS
-        return NOISE_ROWS - 1 - sample % NOISE_ROWS
+        return NOISE_ROWS - 1 - since % NOISE_ROWS
 
     def advance_shadow(self, drive_m: float) -> None:
         """Advance a scratch copy of the plant by one sample; the plant is untouched.
@@ -580,12 +638,13 @@ class Plant:
         Afterwards :attr:`measurement` and :attr:`report` describe sample k+1.
 
         Real-time: no allocation visible to Python with the numba kernel (the
-        noise block is refilled in place every ``NOISE_ROWS`` samples; numba
-        itself mallocs and frees one small array descriptor per call); the
-        Python reference creates float objects only.
+        noise block is refilled in place every ``NOISE_ROWS`` samples from the
+        noise origin; numba itself mallocs and frees one small array descriptor
+        per call); the Python reference creates float objects only.
         """
         sample = self.sample_index
-        if (sample + 1) % NOISE_ROWS == 0 and self._prefilled_for != sample:
+        if (sample + 1 - self._noise_origin) % NOISE_ROWS == 0 \
+                and self._prefilled_for != sample:
             self._refill_noise()
         if self._python:
             advance_python(self._list, sample, float(drive_m))

@@ -60,6 +60,29 @@ OPEN_LOOP_MODE = "open_loop"
 #: the pure delay tau of the table when ``[system]`` does not give one [s] (the paper's)
 DEFAULT_DELAY_S = 0.004
 
+# plausibility bounds: a value beyond one is a typo or a unit slip, refused with the key
+#: largest mass of the table, the sliding mass or a storey [kg] (10 000 t)
+MAX_MASS_KG = 1e7
+#: largest linear damping of the table or a storey [N s/m]
+MAX_DAMPING_NS_PER_M = 1e10
+#: largest linear stiffness of the table or a storey [N/m]
+MAX_STIFFNESS_N_PER_M = 1e12
+#: most storeys of a superstructure [-]
+MAX_STOREYS = 100
+#: largest factor a physical model puts on c0 and k0 [-]
+MAX_MODEL_SCALE = 100.0
+#: most coefficients of a transfer function's numerator or denominator [-]
+MAX_TF_COEFFICIENTS = 20
+#: largest Butterworth order N of F_sigma and of the reference band-pass [-]
+#: (N = 8: 16 poles of a band-pass; higher orders are numerically meaningless)
+MAX_FILTER_ORDER = 8
+#: latest record time a reference window may name [s] (one day)
+MAX_RECORD_TIME_S = 86_400.0
+#: longest taper or padding of a reference [s]
+MAX_PAD_S = 600.0
+#: largest target PGA of a reference [m/s^2] (about 100 g)
+MAX_TARGET_PGA_MPS2 = 1000.0
+
 
 @dataclass(frozen=True)
 class Storey:
@@ -224,22 +247,29 @@ def _storeys(section: Section) -> tuple[Storey, ...]:
     storeys = []
     for sub in section.subs("storey"):
         storeys.append(Storey(
-            mass_kg=sub.positive("mass_kg"),
-            damping_Ns_per_m=sub.non_negative("damping_Ns_per_m"),
-            stiffness_N_per_m=sub.positive("stiffness_N_per_m"),
+            mass_kg=sub.positive("mass_kg", maximum=MAX_MASS_KG, unit="kg"),
+            damping_Ns_per_m=sub.non_negative("damping_Ns_per_m",
+                                              maximum=MAX_DAMPING_NS_PER_M, unit="N s/m"),
+            stiffness_N_per_m=sub.positive("stiffness_N_per_m",
+                                           maximum=MAX_STIFFNESS_N_PER_M, unit="N/m"),
         ))
         sub.finish()
+    if len(storeys) > MAX_STOREYS:
+        raise section.error("storey", f"must be at most {MAX_STOREYS} storeys, not "
+                                      f"{len(storeys)}")
     return tuple(storeys)
 
 
 def _system(section: Section) -> SystemParams:
     system = SystemParams(
-        table_mass_kg=section.positive("table_mass_kg"),
-        table_damping_Ns_per_m=section.non_negative("table_damping_Ns_per_m"),
-        table_stiffness_N_per_m=section.positive("table_stiffness_N_per_m"),
+        table_mass_kg=section.positive("table_mass_kg", maximum=MAX_MASS_KG, unit="kg"),
+        table_damping_Ns_per_m=section.non_negative(
+            "table_damping_Ns_per_m", maximum=MAX_DAMPING_NS_PER_M, unit="N s/m"),
+        table_stiffness_N_per_m=section.positive(
+            "table_stiffness_N_per_m", maximum=MAX_STIFFNESS_N_PER_M, unit="N/m"),
         delay_s=section.number("delay_s", DEFAULT_DELAY_S, check=lambda v: 0 < v < 1.0,
                                what="> 0 s and < 1 s"),
-        sliding_mass_kg=section.positive("sliding_mass_kg"),
+        sliding_mass_kg=section.positive("sliding_mass_kg", maximum=MAX_MASS_KG, unit="kg"),
         storeys=_storeys(section),
     )
     section.finish()
@@ -251,20 +281,21 @@ def _model(name: str, section: Section, system: SystemParams | None) -> ModelSpe
     delay = section.number("delay_s", system.delay_s if system else DEFAULT_DELAY_S,
                            check=lambda v: 0 < v < 1.0, what="> 0 s and < 1 s")
     if kind == "transfer_function":
-        num = section.numbers("num")
-        den = section.numbers("den")
+        num = section.numbers("num", max_length=MAX_TF_COEFFICIENTS, finite=True)
+        den = section.numbers("den", max_length=MAX_TF_COEFFICIENTS, finite=True)
         if not num or not den or den[0] == 0:
             raise section.error("den", "must have a non-zero leading coefficient")
         spec: ModelSpec = TransferFunctionModelSpec(name, num, den, delay)
     else:
         if system is None:
             raise section.error("kind", "a physical model needs a [system] section")
-        scale = section.positive("table_scale", 1.0)
+        scale = section.positive("table_scale", 1.0, maximum=MAX_MODEL_SCALE)
         spec = PhysicalModelSpec(
             name=name,
             system=system,
-            damping_scale=section.positive("damping_scale", scale),
-            stiffness_scale=section.positive("stiffness_scale", scale),
+            damping_scale=section.positive("damping_scale", scale, maximum=MAX_MODEL_SCALE),
+            stiffness_scale=section.positive("stiffness_scale", scale,
+                                             maximum=MAX_MODEL_SCALE),
             delay_s=delay,
         )
     section.finish()
@@ -276,22 +307,29 @@ def _reference(section: Section) -> ReferenceConfig:
     if not isinstance(window, list) or not 1 <= len(window) <= 2:
         raise section.error("window_s", "must be [start] or [start, end] in seconds")
     start = window[0]
-    if isinstance(start, bool) or not isinstance(start, int | float) or start < 0:
-        raise section.error("window_s", f"start must be a number >= 0, not {start!r}")
+    if (isinstance(start, bool) or not isinstance(start, int | float)
+            or not 0 <= start < MAX_RECORD_TIME_S):
+        raise section.error("window_s", f"start must be a number >= 0 and < "
+                                        f"{MAX_RECORD_TIME_S:g} s, not {start!r}")
     end = window[1] if len(window) == 2 else None
     if end is not None and (isinstance(end, bool) or not isinstance(end, int | float)
-                            or end <= start):
-        raise section.error("window_s", f"end must be a number > start, not {end!r}")
+                            or not start < end <= MAX_RECORD_TIME_S):
+        raise section.error("window_s", f"end must be a number > start and <= "
+                                        f"{MAX_RECORD_TIME_S:g} s, not {end!r}")
     d = ReferenceConfig()
     ref = ReferenceConfig(
         window_s=(float(start), None if end is None else float(end)),
-        taper_s=section.non_negative("taper_s", d.taper_s),
-        pad_before_s=section.non_negative("pad_before_s", d.pad_before_s),
-        pad_after_s=section.non_negative("pad_after_s", d.pad_after_s),
+        taper_s=section.non_negative("taper_s", d.taper_s, maximum=MAX_PAD_S, unit="s"),
+        pad_before_s=section.non_negative("pad_before_s", d.pad_before_s, maximum=MAX_PAD_S,
+                                          unit="s"),
+        pad_after_s=section.non_negative("pad_after_s", d.pad_after_s, maximum=MAX_PAD_S,
+                                         unit="s"),
         baseline=_choice(section, "baseline", d.baseline, BASELINES),
         bandpass_hz=_corners(section),
-        bandpass_order=section.integer("bandpass_order", d.bandpass_order, minimum=1),
-        target_pga_mps2=(section.positive("target_pga_mps2", 1.0)
+        bandpass_order=section.integer("bandpass_order", d.bandpass_order, minimum=1,
+                                       maximum=MAX_FILTER_ORDER),
+        target_pga_mps2=(section.positive("target_pga_mps2", 1.0,
+                                          maximum=MAX_TARGET_PGA_MPS2, unit="m/s^2")
                          if "target_pga_mps2" in section.data else None),
     )
     section.finish()
@@ -347,7 +385,8 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
     d = ControllerConfig()
     controller = ControllerConfig(
         filter_band_hz=band(ctl, "filter_band_hz", d.filter_band_hz, nyquist),
-        filter_order=ctl.integer("filter_order", d.filter_order, minimum=1),
+        filter_order=ctl.integer("filter_order", d.filter_order, minimum=1,
+                                 maximum=MAX_FILTER_ORDER),
         error_feedback_gain=ctl.number("error_feedback_gain", d.error_feedback_gain,
                                        check=lambda v: 0 <= v <= 1, what="in [0, 1]"),
     )
@@ -365,7 +404,7 @@ def parse_config(data: Mapping[str, Any], path: str = "<config>") -> Config:
     realtime = parse_realtime(top.sub("realtime", {}))
     daemon = parse_daemon(top.sub("daemon", {}))
     driver = parse_driver(top.sub("driver", {}), fs, system, plant)
-    safety = limits_from_mapping(top.raw("safety", {}), path, "safety")
+    safety = limits_from_mapping(top.raw("safety", {}), path, "safety", sample_rate_hz=fs)
     preflight = parse_preflight(top.sub("preflight", {}))
 
     sim = top.sub("simulate", {})

@@ -15,6 +15,8 @@ from nsbc_rt.config.section import Section
 
 #: plants the margins can be computed against
 PREFLIGHT_PLANTS = ("bare_table", "frf")
+#: the largest factor on c0 and k0 a sweep may try [-]
+MAX_SWEEP_SCALE = 100.0
 
 
 @dataclass(frozen=True)
@@ -70,9 +72,10 @@ def parse_preflight(section: Section) -> PreflightConfig:
     frf_file = section.string("frf_file", "")
     scales = section.numbers("sweep_scales", (1.0, 2.5, 0.05), length=3)
     first, last, step = (float(v) for v in scales)
-    if not (0 < first <= last and step > 0):
+    if not (0 < first <= last <= MAX_SWEEP_SCALE and step > 0):
         raise section.error("sweep_scales", "must be [first, last, step] with "
-                                            "0 < first <= last and step > 0")
+                                            f"0 < first <= last <= {MAX_SWEEP_SCALE:g} and "
+                                            "step > 0")
     if (last - first) / step > 1000:
         raise section.error("sweep_scales", "has more than 1000 steps")
     config = PreflightConfig(

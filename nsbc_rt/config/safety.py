@@ -87,7 +87,7 @@ class SupervisorLimits:
     max_consecutive_overruns: int = 20
     ramp_velocity_mps: float = 0.25
     ramp_accel_mps2: float = 50.0
-    abort_velocity_mps: float = 0.5
+    abort_velocity_mps: float = 1.0
     abort_accel_mps2: float = 200.0
     max_late_periods: int = 5
     on_log_fault: str = "stop"
@@ -110,9 +110,45 @@ _INTEGER_KEYS = ("sensor_timeout_samples", "max_consecutive_overruns", "growth_w
                  "sensor_stuck_samples", "max_late_periods")
 #: the fields that take one of a few words
 _CHOICES = {"on_log_fault": ("stop", "continue")}
+#: plausibility bounds: the largest value of each number [its unit]; beyond one is a
+#: typo or a unit slip (1e308 m of stroke), refused with the key
+UPPER_BOUNDS: dict[str, tuple[float, str]] = {
+    "drive_stroke_m": (2.0, "m"),
+    "drive_velocity_mps": (10.0, "m/s"),
+    "drive_accel_mps2": (10_000.0, "m/s^2"),
+    "sensor_timeout_samples": (50_000, "samples"),
+    "accel_range_mps2": (10_000.0, "m/s^2"),
+    "disp_range_m": (5.0, "m"),
+    "max_consecutive_overruns": (50_000, "cycles"),
+    "ramp_velocity_mps": (10.0, "m/s"),
+    "ramp_accel_mps2": (10_000.0, "m/s^2"),
+    "abort_velocity_mps": (10.0, "m/s"),
+    "abort_accel_mps2": (10_000.0, "m/s^2"),
+    "max_late_periods": (50_000, "periods"),
+    "divergence_window_s": (10.0, "s"),
+    "divergence_release_s": (600.0, "s"),
+    "divergence_floor_mps2": (10_000.0, "m/s^2"),
+    "divergence_ratio": (1000.0, ""),
+    "drive_level_mps2": (10_000.0, "m/s^2"),
+    "growth_window_s": (10.0, "s"),
+    "growth_factor": (100.0, ""),
+    "growth_floor_mps2": (10_000.0, "m/s^2"),
+    "growth_windows": (1000, "windows"),
+    "sensor_stuck_samples": (500_000, "samples"),
+    "actuator_force_N": (1e8, "N"),
+}
+#: the counts of samples or periods that must also fit in this long at the loop rate [s]
+#: (a sensor silent for more than a second is not a timeout worth waiting for)
+SECONDS_BOUNDS: dict[str, float] = {
+    "sensor_timeout_samples": 1.0,
+    "max_consecutive_overruns": 1.0,
+    "max_late_periods": 1.0,
+    "sensor_stuck_samples": 10.0,
+}
 
 
-def limits_from_mapping(data: Mapping, file: str, key: str = "safety") -> SupervisorLimits:
+def limits_from_mapping(data: Mapping, file: str, key: str = "safety", *,
+                        sample_rate_hz: float | None = None) -> SupervisorLimits:
     """Validate a ``[safety]`` TOML table into :class:`SupervisorLimits`.
 
     Every key is optional (the defaults of :class:`SupervisorLimits`).  Not real-time.
@@ -123,13 +159,18 @@ def limits_from_mapping(data: Mapping, file: str, key: str = "safety") -> Superv
         The parsed table (``{}`` when the file has none).
     file, key
         Config file and table name, for the error messages.
+    sample_rate_hz
+        The loop rate fs [Hz]; with it, the counts of :data:`SECONDS_BOUNDS` must
+        also fit in their time at fs.
 
     Raises
     ------
     ConfigError
         Naming ``key.NAME`` and the file: an unknown key, a value of the wrong
-        type, a limit that is not positive and finite, an integer below 1, a
-        growth factor <= 1, or a ramp bound above its drive limit.
+        type, a limit that is not positive and finite, a value beyond its
+        plausibility bound (:data:`UPPER_BOUNDS`, :data:`SECONDS_BOUNDS`), an
+        integer below 1, a growth factor <= 1, or a ramp bound above its drive
+        limit.
     """
     if not isinstance(data, Mapping):
         raise ConfigError("must be a table", file=file, key=key)
@@ -168,6 +209,15 @@ def limits_from_mapping(data: Mapping, file: str, key: str = "safety") -> Superv
             value = float(value)
             if not 0.0 < value < math.inf:
                 raise error(name, f"must be > 0 and finite, not {value!r}")
+        if name in UPPER_BOUNDS and value > UPPER_BOUNDS[name][0]:
+            bound, unit = UPPER_BOUNDS[name]
+            raise error(name, f"must be <= {bound:g}{' ' + unit if unit else ''} (a plausible "
+                              f"limit), not {value!r}")
+        if name in SECONDS_BOUNDS and sample_rate_hz is not None:
+            most = int(SECONDS_BOUNDS[name] * sample_rate_hz)
+            if value > most:
+                raise error(name, f"must be <= {most} ({SECONDS_BOUNDS[name]:g} s at "
+                                  f"{sample_rate_hz:g} Hz), not {value!r}")
         values[name] = value
     if values["growth_factor"] <= 1.0:
         raise error("growth_factor", f"must be > 1, not {values['growth_factor']!r}")

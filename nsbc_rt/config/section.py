@@ -57,18 +57,27 @@ class Section:
             raise self.error(name, f"must be {what}, not {value!r}")
         return value
 
-    def positive(self, name: str, default: Any = ...) -> float:
-        return self.number(name, default, check=lambda v: 0 < v < math.inf, what="> 0")
+    def positive(self, name: str, default: Any = ..., *, maximum: float = math.inf,
+                 unit: str = "") -> float:
+        """A number > 0 and, with ``maximum``, <= ``maximum`` [``unit``] (a plausible bound)."""
+        return self.number(name, default, check=lambda v: 0 < v < math.inf and v <= maximum,
+                           what="> 0" + _at_most(maximum, unit))
 
-    def non_negative(self, name: str, default: Any = ...) -> float:
-        return self.number(name, default, check=lambda v: 0 <= v < math.inf, what=">= 0")
+    def non_negative(self, name: str, default: Any = ..., *, maximum: float = math.inf,
+                     unit: str = "") -> float:
+        """A number >= 0 and, with ``maximum``, <= ``maximum`` [``unit``]."""
+        return self.number(name, default, check=lambda v: 0 <= v < math.inf and v <= maximum,
+                           what=">= 0" + _at_most(maximum, unit))
 
-    def integer(self, name: str, default: Any = ..., *, minimum: int | None = None) -> int:
+    def integer(self, name: str, default: Any = ..., *, minimum: int | None = None,
+                maximum: int | None = None) -> int:
         value = self.raw(name, default)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(name, f"must be an integer, not {value!r}")
         if minimum is not None and value < minimum:
             raise self.error(name, f"must be >= {minimum}, not {value!r}")
+        if maximum is not None and value > maximum:
+            raise self.error(name, f"must be <= {maximum}, not {value!r}")
         return value
 
     def boolean(self, name: str, default: Any = ...) -> bool:
@@ -77,23 +86,31 @@ class Section:
             raise self.error(name, f"must be true or false, not {value!r}")
         return value
 
-    def string(self, name: str, default: Any = ..., *, choices: tuple[str, ...] = ()) -> str:
+    def string(self, name: str, default: Any = ..., *, choices: tuple[str, ...] = (),
+               max_length: int = 4096) -> str:
         value = self.raw(name, default)
         if not isinstance(value, str):
             raise self.error(name, f"must be a string, not {value!r}")
+        if len(value) > max_length:
+            raise self.error(name, f"must be at most {max_length} characters, not "
+                                   f"{len(value)}")
         if choices and value not in choices:
             raise self.error(name, f"must be one of {', '.join(choices)}, not {value!r}")
         return value
 
-    def numbers(self, name: str, default: Any = ..., *, length: int | None = None) -> tuple:
+    def numbers(self, name: str, default: Any = ..., *, length: int | None = None,
+                max_length: int = 64, finite: bool = False) -> tuple:
+        """A list of numbers (``finite``: no ``inf`` either; at most ``max_length``)."""
         value = self.raw(name, default)
         if not isinstance(value, list | tuple) or any(
             isinstance(v, bool) or not isinstance(v, int | float) for v in value
         ):
-            raise self.error(name, f"must be a list of numbers, not {value!r}")
+            raise self.error(name, f"must be a list of numbers, not {_brief(value)}")
         if length is not None and len(value) != length:
             raise self.error(name, f"must hold {length} numbers, not {len(value)}")
-        if not all(math.isfinite(v) or v == math.inf for v in value):
+        if len(value) > max_length:
+            raise self.error(name, f"must hold at most {max_length} numbers, not {len(value)}")
+        if not all(math.isfinite(v) or (v == math.inf and not finite) for v in value):
             raise self.error(name, "must hold finite numbers")
         return tuple(float(v) for v in value)
 
@@ -112,6 +129,19 @@ class Section:
         if unknown:
             raise self.error(unknown[0], "is not a known key" + (
                 f" (unknown keys: {', '.join(unknown)})" if len(unknown) > 1 else ""))
+
+
+def _at_most(maximum: float, unit: str) -> str:
+    """`` and <= 2 m``-style text of an upper bound (empty without one)."""
+    if maximum == math.inf:
+        return ""
+    return f" and <= {maximum:g}" + (f" {unit}" if unit else "")
+
+
+def _brief(value: Any, limit: int = 80) -> str:
+    """``repr`` of a config value, cut to ``limit`` characters (one line in any message)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def band(section: Section, name: str, default: tuple[float, float],

@@ -61,6 +61,11 @@ STATUS_BRIDGED = 2
 STATUS_SENSOR_DISAGREE = 4
 #: the table's gateway reports a fault (its watchdog latched, output ramping to zero)
 STATUS_GATEWAY_FAULT = 8
+#: an interlock of the table is open (emergency stop, amplifier not ready)
+STATUS_INTERLOCK = 16
+#: the bits that mean the table no longer follows the drive: a ``DRIVER_FAULT`` while
+#: the table moves (the executor checks them every sample)
+STATUS_FATAL_MASK = STATUS_GATEWAY_FAULT | STATUS_INTERLOCK
 
 
 class Lifecycle(enum.Enum):
@@ -325,8 +330,11 @@ class Driver(abc.ABC):
         """A run starts with the sample whose measurement :meth:`read` just returned.
 
         The loop calls this once per run, while it starts the run, after that
-        sample's ``read`` and before its ``write``.  The default does nothing;
-        the ``sim`` backend times its injected faults from here.  Not per
+        sample's ``read`` and before its ``write``, and takes the sample's values
+        from the measurement array afterwards: a backend may deliver the reading
+        anew here (the ``sim`` backend restarts its sensor noise at the run's
+        sample 0).  The default does nothing; the ``sim`` backend also times its
+        injected faults from here.  Not per
         sample, but called inside the paced loop: it must return within well
         under a sample period (no I/O that can block).
         """

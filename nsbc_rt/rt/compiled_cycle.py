@@ -6,8 +6,8 @@ leave the interpreter for whole stretches of a run.  :func:`running_chunk`
 does, for up to ``max_cycles`` samples, exactly what
 :meth:`~nsbc_rt.rt.executor.Executor.cycle` does in Python for a RUNNING
 sample, and the pacing around it: sleep to the deadline (``clock_nanosleep``
-TIMER_ABSTIME until ``spin_ns`` before it, then spin, as
-:meth:`~nsbc_rt.rt.loop.Pacer.wait`), read, controller step and supervisor
+TIMER_ABSTIME until ``spin_ns`` before it, then spin, and re-anchor after a
+missed deadline, as :meth:`~nsbc_rt.rt.loop.Pacer.wait`), read, controller step and supervisor
 (:func:`~nsbc_rt.rt.cycle.running_step`), write (the driver's kernel), push
 (:func:`~nsbc_rt.rt.cycle.finish_sample`), and close the cycle as
 :meth:`~nsbc_rt.rt.loop.Pacer.finish_cycle`.  No interpreter runs between the
@@ -16,8 +16,11 @@ the caches cold after a sleep (docs/BENCHMARKS.md (c)).
 
 It hands back to Python, before doing anything Python must do, when:
 
-* a command is pending (``CHUNK_COMMAND``): the current cycle has waited but
-  not started; the executor runs it in Python, command first;
+* the current cycle has waited but must not start here (``CHUNK_WAITED``): a
+  command, a stop or abort request, or a log fault is pending, the wake-up
+  was a stall (more than ``max_late_ns`` late), or the driver's reading carries
+  a fatal status bit; the executor runs the cycle in Python, which handles them
+  first;
 * the step tripped a fault or played the last reference sample
   (``CHUNK_TAIL``): the executor finishes that cycle (ramp start, write, push);
 * ``max_cycles`` are done (``CHUNK_DONE``): the executor asks the driver for
@@ -44,7 +47,13 @@ import numpy as np
 from numba import njit, types
 from numba.extending import intrinsic
 
-from nsbc_rt.hardware.driver import MEAS_SAMPLE, MEAS_TABLE_ACCEL, MEAS_TABLE_DISP
+from nsbc_rt.hardware.driver import (
+    MEAS_SAMPLE,
+    MEAS_STATUS,
+    MEAS_TABLE_ACCEL,
+    MEAS_TABLE_DISP,
+    STATUS_FATAL_MASK,
+)
 from nsbc_rt.rt.cycle import finish_sample, running_step
 from nsbc_rt.rt.ring import FIELD_INDEX
 from nsbc_rt.rt.states import State
@@ -67,6 +76,9 @@ CHUNK_DTYPE = np.dtype([
     # the run: reference sample k, its length, the driver's sample, the command handled
     ("k", np.int64), ("n_reference", np.int64), ("driver_sample", np.int64),
     ("seen_seq", np.int64),
+    # the priority channel and the log fault as last handled; a stall's lateness [ns]
+    ("stop_seen", np.int64), ("abort_seen", np.int64), ("log_fault_seen", np.int64),
+    ("max_late_ns", np.int64),
     # the last reading's counter, the last and previous drive [m]
     ("last_reading", np.float64), ("last_drive", np.float64), ("prev_drive", np.float64),
     # hand-back: the current cycle's latency and start [ns]; for a tail, its
@@ -81,9 +93,10 @@ CHUNK_DTYPE = np.dtype([
 IO_SIGNATURE = types.void(types.voidptr, types.int64, types.voidptr, types.int64, types.int64,
                           types.int64, types.float64)
 
-CHUNK_DONE, CHUNK_COMMAND, CHUNK_TAIL = 0, 1, 2
+CHUNK_DONE, CHUNK_WAITED, CHUNK_TAIL = 0, 1, 2
 _RUNNING = int(State.RUNNING)
 _COMPUTE = FIELD_INDEX["compute_us"]
+_START = FIELD_INDEX["cycle_start_s"]
 
 
 @intrinsic
@@ -129,7 +142,7 @@ def running_chunk(max_cycles, paced, loop, advance, io_buffer, io_record, measur
     """Run up to ``max_cycles`` RUNNING samples; return (code, complete cycles).
 
     Real-time: see the module docstring.  ``code`` is ``CHUNK_DONE``,
-    ``CHUNK_COMMAND`` or ``CHUNK_TAIL``; on a hand-back the record holds the
+    ``CHUNK_WAITED`` or ``CHUNK_TAIL``; on a hand-back the record holds the
     current cycle's latency and start time (and, for a tail, its measurement,
     drive and flags), and the cycle is not counted as done.
 
@@ -177,13 +190,18 @@ def running_chunk(max_cycles, paced, loop, advance, io_buffer, io_record, measur
             while now < deadline:
                 now = monotonic_ns(timespec)
             latency = now - deadline
-            if latency > period // 2:
+            if latency > period // 2:  # no catch-up: the next deadline is a period from now
                 s.missed += 1
+                deadline = now
+                s.deadline_ns = now
         start = now
         s.latency_ns = latency
         s.start_ns = start
-        if status.cmd_seq != s.seen_seq:
-            return CHUNK_COMMAND, done
+        if (status.cmd_seq != s.seen_seq or status.abort_seq != s.abort_seen
+                or status.stop_seq != s.stop_seen or status.log_fault != s.log_fault_seen
+                or latency > s.max_late_ns
+                or int(measurement[MEAS_STATUS]) & STATUS_FATAL_MASK != 0):
+            return CHUNK_WAITED, done
         table_accel = measurement[MEAS_TABLE_ACCEL]
         table_disp = measurement[MEAS_TABLE_DISP]
         reading = measurement[MEAS_SAMPLE]
@@ -205,6 +223,7 @@ def running_chunk(max_cycles, paced, loop, advance, io_buffer, io_record, measur
         s.driver_sample += 1
         s.prev_drive = s.last_drive
         s.last_drive = drive
+        row[_START] = start * 1e-9
         finish_sample(ring_rows, ring_header, row, words, sample_rate_hz, running,
                       table_accel, table_disp, drive, latency, s.overruns, s.missed, k + 1)
         now = monotonic_ns(timespec)

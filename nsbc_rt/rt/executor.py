@@ -13,7 +13,8 @@ table and whatever keeps time:
 Per sample, in every state::
 
     measurement = driver.read()
-    (a pending command is handled here: on_command)
+    a stop or abort request (the priority channel), then a pending command
+    (on_command), then a log fault and a stall are handled here
     RUNNING:    drive, flags = controller step + supervisor     (rt/cycle.py)
                 a fault or the reference's end starts the ramp
     RAMP_DOWN:  drive = ramp step; the supervisor checks sensors and timing
@@ -42,8 +43,10 @@ import numpy as np
 
 from nsbc_rt.hardware.driver import (
     MEAS_SAMPLE,
+    MEAS_STATUS,
     MEAS_TABLE_ACCEL,
     MEAS_TABLE_DISP,
+    STATUS_FATAL_MASK,
     CompiledIo,
     Driver,
 )
@@ -56,6 +59,7 @@ from nsbc_rt.rt.cycle import (
     running_step,
     running_step_reference,
 )
+from nsbc_rt.rt.limits import FAULT_DRIVER, FAULT_LOG, FAULT_STALL
 from nsbc_rt.rt.loop import Pacer
 from nsbc_rt.rt.ramp import RampDown
 from nsbc_rt.rt.ring import FIELD_INDEX, N_FIELDS, SampleRing
@@ -64,6 +68,7 @@ from nsbc_rt.rt.supervisor import Supervisor, describe_flags
 
 _F = FIELD_INDEX
 _COMPUTE = FIELD_INDEX["compute_us"]
+_START = FIELD_INDEX["cycle_start_s"]
 #: which of Executor._arrays_of() the step changes: zi, drive history, its position, out,
 #: supervisor state (the rest are parameters)
 _STATE_ARRAYS = (1, 4, 5, 6, 7)
@@ -152,7 +157,10 @@ class Executor:
         self.samples = samples
         self.words = words
         self._status = words[0]
-        self._cmd_seq = words["cmd_seq"]  # an int64 view: one compare per sample
+        self._cmd_seq = words["cmd_seq"]  # int64 views: one compare each per sample
+        self._stop_seq = words["stop_seq"]
+        self._abort_seq = words["abort_seq"]
+        self._log_fault = words["log_fault"]
         self._emit = emit
         self.pacing = pacing  # (a property: also sets the flags the cycle tests)
         self.fs = float(sample_rate_hz)
@@ -160,9 +168,17 @@ class Executor:
         self.pacer = Pacer(self.period_ns, spin_ns)
         self.supervisor = Supervisor(safety, self.fs, kernel=kernel)
         self.ramp = RampDown(safety, self.fs)
+        #: a wake-up later than this is a stall [ns] (``[safety] max_late_periods``)
+        self.max_late_ns = int(getattr(safety, "max_late_periods", 5)) * self.period_ns
+        self.on_log_fault = str(getattr(safety, "on_log_fault", "stop"))
         self.state = State.IDLE
         self.row = np.zeros(N_FIELDS)
         self.seen_seq = int(self._status["cmd_seq"])
+        self.stop_seen = int(self._status["stop_seq"])
+        self.abort_seen = int(self._status["abort_seq"])
+        self.log_fault_seen = 0
+        self._excuse_late = True   # the first wake-up, and the one after a command
+        self._expected_ns = 0      # hardware pacing: when the next reading is due [ns]
         self.on_command: Callable[[], bool] | None = None
         self.controller: NsbcController | None = None
         self.reference = np.zeros((3, 1))
@@ -249,6 +265,7 @@ class Executor:
         previous = self.state
         self.state = state
         self._status["state"] = int(state)
+        self.pacer.strict = state == State.RAMP_DOWN  # the ramp holds against wall time
         self.emit("state", previous=previous.name, **fields)
 
     # ------------------------------------------------------------------ transitions
@@ -333,17 +350,57 @@ class Executor:
                   **self.run_info)
         self._set_state(target)
 
-    def stop(self, command: Command = Command.STOP) -> None:
-        """STOP or ABORT: ramp the drive to zero from where it is."""
-        next_state(self.state, command)
-        self._begin_ramp(0, command.name.lower())
+    def stop(self, command: Command = Command.STOP) -> str:
+        """STOP or ABORT, accepted in every state; returns what it did.
 
-    def halt(self, reason: str) -> None:
-        """Bring the table to rest from any state: ramp down if RUNNING, disarm if ARMED."""
-        if self.state == State.RUNNING:
-            self._begin_ramp(0, reason)
-        elif self.state == State.ARMED:
+        RUNNING: ramp the drive to zero from where it is (ABORT with the abort
+        bounds).  RAMP_DOWN: the ramp goes on (ABORT switches it to the abort
+        bounds).  ARMED: disarm.  Elsewhere the table is at rest already.
+        Not per sample.
+        """
+        next_state(self.state, command)  # every state allows them (rt/states.py)
+        return self.halt(command.name.lower(), abort=command == Command.ABORT)
+
+    def halt(self, reason: str, abort: bool = False) -> str:
+        """Bring the table to rest from any state; returns what it did.
+
+        RUNNING ramps down (with the abort bounds if ``abort``), RAMP_DOWN goes
+        on (switched to the abort bounds if ``abort``), ARMED disarms.
+        """
+        state = self.state
+        if state == State.RUNNING:
+            self._begin_ramp(0, reason, abort=abort)
+            return "ramping down" + (" (abort)" if abort else "")
+        if state == State.RAMP_DOWN:
+            if abort and not self.ramp.aborting:
+                self.ramp.select(True)
+                self.emit("ramp", reason=reason, abort=True)
+                return "ramping down, now with the abort limits"
+            return "already ramping down"
+        if state == State.ARMED:
             self.disarm()
+            return "disarmed"
+        return f"at rest ({state.name})"
+
+    def serve_halts(self) -> None:
+        """Act on the stop and abort requests of the priority channel (abort first).
+
+        Called every cycle the control block's ``abort_seq`` or ``stop_seq``
+        differs from what was served, before the command mailbox.  Not per
+        sample (rare); emits an event.
+        """
+        status = self._status
+        abort_seq, stop_seq = int(self._abort_seq[0]), int(self._stop_seq[0])
+        if abort_seq != self.abort_seen:
+            self.abort_seen = abort_seq
+            outcome = self.halt("abort", abort=True)
+            status["abort_served"] = abort_seq
+            self.emit("halt", command="abort", outcome=outcome)
+        if stop_seq != self.stop_seen:
+            self.stop_seen = stop_seq
+            outcome = self.halt("stop")
+            status["stop_served"] = stop_seq
+            self.emit("halt", command="stop", outcome=outcome)
 
     def clear(self) -> None:
         """CLEAR: leave FAULT for IDLE."""
@@ -353,16 +410,82 @@ class Executor:
         self._set_state(target)
 
     # ------------------------------------------------------------------ faults and ramps
-    def _begin_ramp(self, flags: int, reason: str) -> None:
-        """Leave RUNNING: ramp the drive to zero from where it is."""
-        self.ramp.start_from_drives(self.last_drive, self.prev_drive)
+    def _begin_ramp(self, flags: int, reason: str, *, abort: bool = False,
+                    from_rest: bool = False, **info: Any) -> None:
+        """Leave RUNNING: ramp the drive to zero from where it is.
+
+        ``abort`` ramps with the abort bounds; ``from_rest`` starts the ramp at
+        the last drive with zero velocity (after a stall the drive has been
+        held).  A supervisor trip's values go into the fault event; other
+        faults pass theirs in ``info``.
+        """
+        self.ramp.select(abort)
+        if from_rest:
+            self.ramp.start(self.last_drive, 0.0)
+        else:
+            self.ramp.start_from_drives(self.last_drive, self.prev_drive)
+        if flags:
+            self._latch(flags, **(info or self.supervisor.trip_info()))
+        self._set_state(State.RAMP_DOWN, reason=reason)
+
+    def _latch(self, flags: int, **info: Any) -> None:
+        """Latch ``flags`` into the run's faults and emit the fault event."""
         self.fault_flags |= flags
         self._status["fault_flags"] = self.fault_flags
-        if flags:
-            info = self.supervisor.trip_info()
-            self._status["trip_sample"] = self.samples.write_count
-            self.emit("fault", flags=int(flags), faults=describe_flags(flags), **info)
-        self._set_state(State.RAMP_DOWN, reason=reason)
+        self._status["trip_sample"] = self.samples.write_count
+        self.emit("fault", flags=int(flags), faults=describe_flags(flags), **info)
+
+    def _on_stall(self, latency_ns: int) -> None:
+        """A wake-up ``latency_ns`` late, beyond ``max_late_ns``: no catch-up.
+
+        RUNNING: a ``STALL`` fault, and the ramp starts from the held drive at
+        rest; RAMP_DOWN: the fault is latched and the ramp restarts from rest
+        where it is; otherwise (the drive is zero) an event.  The pacer has
+        re-anchored already, so the missed samples are skipped.  Not per sample.
+        """
+        status = self._status
+        status["stall_ns"] = max(int(status["stall_ns"]), int(latency_ns))
+        late = {"late_ms": latency_ns * 1e-6, "max_late_ms": self.max_late_ns * 1e-6}
+        if self.state == State.RUNNING:
+            self._begin_ramp(FAULT_STALL, "stall", from_rest=True, **late)
+        elif self.state == State.RAMP_DOWN:
+            self._latch(FAULT_STALL, **late)
+            self.ramp.start(self.ramp.drive_m, 0.0)
+        else:
+            self.emit("stall", **late)
+
+    def _on_driver_fault(self, status: int) -> None:
+        """The driver reports that the table no longer follows (``STATUS_FATAL_MASK``).
+
+        RUNNING: ``DRIVER_FAULT`` and the ramp; RAMP_DOWN: latched once.  Not per
+        sample.
+        """
+        if self.fault_flags & FAULT_DRIVER:
+            return
+        info = {"driver_status": status}
+        if self.state == State.RUNNING:
+            self._begin_ramp(FAULT_DRIVER, "driver fault", **info)
+        else:
+            self._latch(FAULT_DRIVER, **info)
+
+    def _on_log_fault(self) -> None:
+        """The logger reports a write error (``log_fault``, an errno) or its end.
+
+        While a run moves the table: ``LOG_FAULT`` is latched and
+        ``[safety] on_log_fault`` applies ("stop": ramp down now; "continue":
+        play on, end in FAULT).  Otherwise an event.  Not per sample.
+        """
+        code = int(self._log_fault[0])
+        self.log_fault_seen = code
+        if code == 0:
+            return
+        info = {"errno": code, "action": self.on_log_fault}
+        if self.state == State.RUNNING and self.on_log_fault == "stop":
+            self._begin_ramp(FAULT_LOG, "log fault", **info)
+        elif self.state in (State.RUNNING, State.RAMP_DOWN):
+            self._latch(FAULT_LOG, **info)
+        else:
+            self.emit("log_fault", **info)
 
     def _end_run(self) -> None:
         """The ramp rests at zero: IDLE or FAULT, the run's end, the driver deactivated."""
@@ -406,17 +529,35 @@ class Executor:
         steady state.
         """
         measurement = self.driver.read()
-        if self._hardware:  # the sample is due when it arrives
-            self.pacer.deadline_ns = time.monotonic_ns()
+        if self._hardware:  # the sample is due when it arrives; late if long after the last
+            now = time.monotonic_ns()
+            self.pacer.deadline_ns = now
+            if self._expected_ns:
+                latency_ns = max(0, now - self._expected_ns)
+            self._expected_ns = now + self.period_ns
+        excused = self._excuse_late
+        self._excuse_late = False
+        if self._abort_seq[0] != self.abort_seen or self._stop_seq[0] != self.stop_seen:
+            self.serve_halts()  # the priority channel: ahead of any command
+            self._excuse_late = True
+        if self._cmd_seq[0] != self.seen_seq and self.on_command is not None:
+            self._excuse_late = True  # the next wake-up may be late by this command's work
+            if self.on_command():
+                self.pacer.start()  # commands outside a run may take milliseconds
+                self._expected_ns = 0
+                self._status["resyncs"] += 1
+        if self._log_fault[0] != self.log_fault_seen:
+            self._on_log_fault()
+        if latency_ns > self.max_late_ns and self._closes and not excused:
+            self._on_stall(latency_ns)
+        # read after the commands: a START's mark_run_start may deliver the reading anew
         table_accel = measurement[MEAS_TABLE_ACCEL]
         table_disp = measurement[MEAS_TABLE_DISP]
         reading = measurement[MEAS_SAMPLE]
         new_reading = reading != self.last_reading
         self.last_reading = reading
-        if self._cmd_seq[0] != self.seen_seq and self.on_command is not None \
-                and self.on_command():
-            self.pacer.start()  # commands outside a run may take milliseconds
-            self._status["resyncs"] += 1
+        if int(measurement[MEAS_STATUS]) & STATUS_FATAL_MASK and self.running:
+            self._on_driver_fault(int(measurement[MEAS_STATUS]))
         row = self.row
         state = self.state
         drive = 0.0
@@ -465,6 +606,7 @@ class Executor:
         self.prev_drive = self.last_drive
         self.last_drive = drive
         pacer = self.pacer
+        self.row[_START] = start_ns * 1e-9
         self._finish_sample(self._ring_rows, self._ring_header, self.row, self.words, self.fs,
                             int(state), table_accel, table_disp, drive, latency_ns,
                             pacer.overruns, pacer.missed, self.k)
@@ -479,8 +621,11 @@ class Executor:
         if paced and self.prewarm_ns:
             self.pacer.sleep_before(self.prewarm_ns)
             self.prewarm()
-        latency = self.pacer.wait() if paced else 0
-        self.cycle(latency, time.monotonic_ns())
+        if paced:
+            latency = self.pacer.wait()
+            self.cycle(latency, self.pacer.wake_ns)  # the cycle starts when the wait ends
+        else:
+            self.cycle(0, time.monotonic_ns())
         if close:
             self._close_cycle()
 
@@ -525,7 +670,8 @@ class Executor:
         """
         io = self._io
         budget = min(self.chunk_cycles, io.budget(), self.n_reference - self.k)
-        if budget <= 0:  # the driver needs its Python side for this sample
+        if budget <= 0 or self._excuse_late:  # the driver needs its Python side for this
+            # sample, or a command was just handled (the Python cycle excuses its lateness)
             self.python_cycle(paced, close=paced)
             return
         pacer, s = self.pacer, self._loop[0]
@@ -540,6 +686,10 @@ class Executor:
         s["n_reference"] = self.n_reference
         s["driver_sample"] = io.sample()
         s["seen_seq"] = self.seen_seq
+        s["stop_seen"] = self.stop_seen
+        s["abort_seen"] = self.abort_seen
+        s["log_fault_seen"] = self.log_fault_seen
+        s["max_late_ns"] = self.max_late_ns
         s["last_reading"] = self.last_reading
         s["last_drive"] = self.last_drive
         s["prev_drive"] = self.prev_drive
@@ -555,7 +705,7 @@ class Executor:
         self.prev_drive = float(s["prev_drive"])
         if done:
             io.commit(done, self.last_drive)
-        if code == cc.CHUNK_COMMAND:  # waited, not started: the Python cycle runs it
+        if code == cc.CHUNK_WAITED:  # waited, not started: the Python cycle runs it
             self.cycle(int(s["latency_ns"]), int(s["start_ns"]))
             if paced:
                 self._close_cycle()

@@ -10,9 +10,14 @@
   ``mlockall``, CPU affinity, 1 ns timer slack, the garbage collector frozen
   and disabled.  Each is a switch; a refusal is a warning, never a crash.
 
-A late cycle is never skipped: the loop runs it at once and it counts.  A
-*missed deadline* is a wake-up more than half a period late; an *overrun* is a
-cycle whose work ends after the next deadline.
+There is no catch-up.  A late cycle runs at once and counts; a *missed
+deadline* is a wake-up more than half a period late, and it re-anchors the
+deadlines: the next one is a period after this wake-up, so missed samples are
+skipped, never run back to back, and no two cycles start less than half a
+period apart.  In :attr:`Pacer.strict` mode (the executor's ramp-down) every
+late wake-up re-anchors, so consecutive cycles are at least a period apart and
+a drive profile computed per sample holds against wall time.  An *overrun* is
+a cycle whose work ends after the next deadline.
 """
 
 from __future__ import annotations
@@ -118,6 +123,10 @@ class Pacer:
         self.missed = 0
         self.overruns = 0
         self.consecutive_overruns = 0
+        #: re-anchor on every late wake-up, not only on a missed deadline
+        self.strict = False
+        #: when the last :meth:`wait` returned [ns] (CLOCK_MONOTONIC)
+        self.wake_ns = 0
 
     def start(self, first_deadline_ns: int | None = None) -> None:
         """Set the first deadline (default: one period from now) and clear counters."""
@@ -150,9 +159,11 @@ class Pacer:
         """Sleep to the current deadline; return the wake-up latency [ns].
 
         Real-time: one ``clock_nanosleep`` and a spin of at most ``spin_ns``;
-        if the deadline has already passed it returns at once (a late cycle
-        is run, not skipped) and counts a missed deadline when it is more
-        than half a period late.
+        if the deadline has already passed it returns at once (the late cycle
+        runs now).  More than half a period late it counts a missed deadline
+        and re-anchors: the deadline becomes this wake-up, so the next one is
+        a period later (no catch-up); in :attr:`strict` mode any lateness
+        re-anchors.
         """
         deadline = self.deadline_ns
         if time.monotonic_ns() < deadline - self.spin_ns:
@@ -161,8 +172,12 @@ class Pacer:
         while now < deadline:
             now = time.monotonic_ns()
         latency = now - deadline
+        self.wake_ns = now
         if latency > self.period_ns // 2:
             self.missed += 1
+            self.deadline_ns = now
+        elif self.strict and latency > 0:
+            self.deadline_ns = now
         return latency
 
     def finish_cycle(self) -> bool:

@@ -235,7 +235,9 @@ class RampDown:
     ----------
     limits
         Anything with ``ramp_velocity_mps`` [m/s] and ``ramp_accel_mps2``
-        [m/s^2] (a :class:`~nsbc_rt.rt.supervisor.SupervisorLimits`).
+        [m/s^2] (a :class:`~nsbc_rt.config.safety.SupervisorLimits`), and
+        optionally the abort bounds ``abort_velocity_mps``, ``abort_accel_mps2``
+        (default: the stop bounds); :meth:`select` chooses between them.
     sample_rate_hz
         Loop rate fs [Hz].
     kernel
@@ -251,13 +253,31 @@ class RampDown:
         if kernel not in ("numba", "python"):
             raise ValueError(f"kernel must be 'numba' or 'python', not {kernel!r}")
         self.sample_rate_hz = float(sample_rate_hz)
-        self.velocity_mps = float(limits.ramp_velocity_mps)
-        self.accel_mps2 = float(limits.ramp_accel_mps2)
-        self.params = ramp_params(self.velocity_mps, self.accel_mps2, self.sample_rate_hz)
+        self._bounds = {False: (float(limits.ramp_velocity_mps), float(limits.ramp_accel_mps2)),
+                        True: (float(getattr(limits, "abort_velocity_mps",
+                                             limits.ramp_velocity_mps)),
+                               float(getattr(limits, "abort_accel_mps2",
+                                             limits.ramp_accel_mps2)))}
+        self._params = {abort: ramp_params(v, a, self.sample_rate_hz)
+                        for abort, (v, a) in self._bounds.items()}
+        self.velocity_mps, self.accel_mps2 = self._bounds[False]
+        self.params = self._params[False].copy()
+        self.aborting = False
         self.state = np.zeros(RAMP_STATE_SIZE)
         self.state[R_DONE] = 1.0
         self.kernel = kernel
         self._step = ramp_step if kernel == "numba" else ramp_step_reference
+
+    def select(self, abort: bool) -> None:
+        """Ramp with the stop bounds (``ramp_*``) or the abort bounds (``abort_*``).
+
+        Takes effect from the next :meth:`step`, also in the middle of a ramp
+        (the ramp goes on from its position and step).  Real-time: copies two
+        floats into the parameter array.
+        """
+        self.aborting = bool(abort)
+        np.copyto(self.params, self._params[self.aborting])
+        self.velocity_mps, self.accel_mps2 = self._bounds[self.aborting]
 
     def start(self, drive_m: float, velocity_mps: float) -> None:
         """Begin at the last drive written [m] moving at ``velocity_mps`` [m/s].

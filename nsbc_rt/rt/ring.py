@@ -56,6 +56,7 @@ SAMPLE_FIELDS = (
     "compute_us",        # read -> step -> write -> push time of the previous sample [us]
     "fault_flags",       # supervisor flags of this sample (bit field) [-]
     "overruns",          # overruns counted so far in this run [-]
+    "cycle_start_s",     # CLOCK_MONOTONIC when the sample's cycle started (after its wait) [s]
 )
 FIELD_INDEX = {name: i for i, name in enumerate(SAMPLE_FIELDS)}
 N_FIELDS = len(SAMPLE_FIELDS)

@@ -7,9 +7,13 @@
       |               +---------------+-----------------+-------------> RAMP_DOWN -+-> FAULT
       +-------------------------- clear (only from FAULT) -----------------------------+
 
-The drive is exactly zero in IDLE, LOADED, ARMED and FAULT.  ``abort`` from
-RUNNING is a ramp-down that ends in FAULT-free IDLE only if nothing tripped;
-a fault always ends in FAULT, which only ``clear`` leaves.
+The drive is exactly zero in IDLE, LOADED, ARMED and FAULT.  ``stop`` and
+``abort`` are accepted in every state, never refused: from RUNNING they ramp
+down (``abort`` with the faster abort limits, and it switches a stop's ramp
+in progress to them), from ARMED they disarm (a later start is refused
+until the operator arms again), elsewhere the table is already at rest.  A
+run stopped or aborted ends in IDLE only if nothing tripped; a fault always
+ends in FAULT, which only ``clear`` leaves.
 """
 
 from __future__ import annotations
@@ -52,15 +56,20 @@ class IllegalTransitionError(NsbcError, ValueError):
 
 #: state -> {command: next state}
 TRANSITIONS: dict[State, dict[Command, State]] = {
-    State.IDLE: {Command.LOAD: State.LOADED, Command.SHUTDOWN: State.IDLE},
+    State.IDLE: {Command.LOAD: State.LOADED, Command.SHUTDOWN: State.IDLE,
+                 Command.STOP: State.IDLE, Command.ABORT: State.IDLE},
     State.LOADED: {Command.LOAD: State.LOADED, Command.UNLOAD: State.IDLE,
-                   Command.ARM: State.ARMED, Command.SHUTDOWN: State.IDLE},
+                   Command.ARM: State.ARMED, Command.SHUTDOWN: State.IDLE,
+                   Command.STOP: State.LOADED, Command.ABORT: State.LOADED},
     State.ARMED: {Command.DISARM: State.LOADED, Command.START: State.RUNNING,
-                  Command.UNLOAD: State.IDLE, Command.SHUTDOWN: State.IDLE},
+                  Command.UNLOAD: State.IDLE, Command.SHUTDOWN: State.IDLE,
+                  Command.STOP: State.LOADED, Command.ABORT: State.LOADED},
     State.RUNNING: {Command.STOP: State.RAMP_DOWN, Command.ABORT: State.RAMP_DOWN,
                     Command.SHUTDOWN: State.RAMP_DOWN},
-    State.RAMP_DOWN: {Command.SHUTDOWN: State.RAMP_DOWN},
-    State.FAULT: {Command.CLEAR: State.IDLE, Command.SHUTDOWN: State.FAULT},
+    State.RAMP_DOWN: {Command.SHUTDOWN: State.RAMP_DOWN, Command.STOP: State.RAMP_DOWN,
+                      Command.ABORT: State.RAMP_DOWN},
+    State.FAULT: {Command.CLEAR: State.IDLE, Command.SHUTDOWN: State.FAULT,
+                  Command.STOP: State.FAULT, Command.ABORT: State.FAULT},
 }
 
 _WHY = {
@@ -69,8 +78,6 @@ _WHY = {
     Command.ARM: "arming needs a LOADED reference",
     Command.DISARM: "only an ARMED table can be disarmed",
     Command.START: "a run starts only from ARMED",
-    Command.STOP: "only a RUNNING table can be stopped",
-    Command.ABORT: "only a RUNNING table can be aborted",
     Command.CLEAR: "only a FAULT can be cleared",
 }
 

@@ -4,15 +4,22 @@ The daemon listens on ``tcp/127.0.0.1:<port>`` by default (multicast scouting
 off, see :mod:`nsbc_rt.service.zenoh_config`); clients connect there and send
 queries to ``nsbc/<rig>/cmd/<name>``.  Every reply is a JSON object with
 ``ok`` and, on refusal, ``error``.  Nothing here runs in the real-time loop.
+
+A client needs only the config's ``[daemon]`` table (:func:`read_daemon_config`),
+and this module imports no numpy: ``nsbc-rt status``, ``stop``, ``abort`` ... start
+in a fraction of a second.
 """
 
 from __future__ import annotations
 
 import json
 import time
+import tomllib
+from pathlib import Path
 
-from nsbc_rt.config import DaemonConfig
-from nsbc_rt.errors import NsbcError
+from nsbc_rt.config.section import Section
+from nsbc_rt.config.service import DaemonConfig, parse_daemon
+from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.service.zenoh_session import close_session
 
 
@@ -24,6 +31,29 @@ class CommandRefusedError(NsbcError, RuntimeError):
     """The daemon refused a command (the message says why)."""
 
     exit_code = 2
+
+
+def read_daemon_config(path: str | Path) -> DaemonConfig:
+    """The ``[daemon]`` table of config file ``path``, validated (defaults: DaemonConfig's).
+
+    Only that table is read and checked (by the loader's own
+    :func:`~nsbc_rt.config.service.parse_daemon`): a client needs the daemon's
+    address and rig name, and a ``stop`` or ``abort`` must not be refused for a
+    mistake elsewhere in a file the running daemon read long ago.
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, is not TOML, or its ``[daemon]`` table is invalid.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"cannot read config: {exc.strerror}", file=str(path)) from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"not valid TOML: {exc}", file=str(path)) from exc
+    return parse_daemon(Section(data.get("daemon", {}), "daemon", str(path)))
 
 
 def daemon_session(daemon: DaemonConfig):

@@ -10,12 +10,19 @@ Process layout (``nsbc-rt daemon --config FILE``)::
 
 The hard loop is started first and must keep running; the telemetry and
 logger processes are restarted if they die (they continue from the ring, which
-holds ``[daemon] ring_seconds`` of samples).  Nothing here runs per sample.
+holds ``[daemon] ring_seconds`` of samples).  One daemon and one hard loop per
+rig: each holds its lock in the rig's run folder
+(:mod:`nsbc_rt.service.lifeline`), and a daemon refuses to start while either
+is held by a live process, naming it; it never removes the shared memory of a
+live loop.  When the daemon dies the kernel tells the hard loop, which aborts
+the run and leaves.  ``stop`` and ``abort`` take the control block's priority
+channel, ahead of (and never waiting for) any other command.  Files are
+created with umask 027 (folders 0750, files 0640; shared memory 0600).
+Nothing here runs per sample.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import signal
@@ -29,26 +36,35 @@ from pathlib import Path
 import numpy as np
 
 from nsbc_rt.config import OPEN_LOOP_MODE, Config, load_config
-from nsbc_rt.control.design import DESIGN_MODES, design_from_config
+from nsbc_rt.control.design import design_from_config
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.records.capability import check_capability, drive_limits, table_limits
 from nsbc_rt.rt import control_block as cb
 from nsbc_rt.rt.controller import pack_design
 from nsbc_rt.rt.plan import save_plan
 from nsbc_rt.rt.ring import EventRing, SampleRing
-from nsbc_rt.rt.states import Command, State
+from nsbc_rt.rt.states import Command, State, next_state
 from nsbc_rt.rt.supervisor import describe_flags
+from nsbc_rt.service.lifeline import (
+    DAEMON_LOCK,
+    HARDLOOP_LOCK,
+    RigBusyError,
+    RigLock,
+    lock_is_held,
+)
+from nsbc_rt.service.payloads import (  # PayloadError, decode_load_payload: moved there
+    ALWAYS_ACT,
+    LoadLimits,
+    PayloadError,
+    check_payload,
+    decode_load_payload,
+    encode_reply,
+)
 from nsbc_rt.service.systemd import notify
 from nsbc_rt.service.telemetry import band_arg
 from nsbc_rt.service.zenoh_session import close_session
 
 COMMANDS = ("load", "arm", "disarm", "unload", "start", "stop", "abort", "clear", "status")
-
-
-class PayloadError(NsbcError, ValueError):
-    """A command payload that cannot be accepted (the reply says why)."""
-
-    exit_code = 2
 
 
 @dataclass
@@ -69,41 +85,6 @@ class Paths:
     def current_run(self) -> Path:
         """The "current run" file the logger reads after a restart."""
         return self.samples.with_name(self.samples.name + ".run.json")
-
-
-def decode_load_payload(payload: bytes, sample_rate_hz: float) -> tuple[dict, dict]:
-    """Validate a ``load`` payload: an ``.npz`` with the prepared reference.
-
-    Arrays ``reference_accel`` [m/s^2], ``reference_vel`` [m/s],
-    ``reference_disp`` [m] at the loop rate, and ``metadata`` (a JSON string:
-    at least ``controller``, ``model``, ``scale``, ``sample_rate_hz``).
-
-    Raises
-    ------
-    PayloadError
-        With the reason, for anything malformed.
-    """
-    try:
-        with np.load(io.BytesIO(payload), allow_pickle=False) as data:
-            arrays = {name: np.asarray(data[name], dtype=np.float64)
-                      for name in ("reference_accel", "reference_vel", "reference_disp")}
-            metadata = json.loads(str(data["metadata"]))
-    except (ValueError, KeyError, OSError, TypeError, json.JSONDecodeError) as exc:
-        raise PayloadError(f"load payload is not a valid reference .npz: {exc}") from exc
-    if not isinstance(metadata, dict):
-        raise PayloadError("load payload metadata must be a JSON object")
-    lengths = {a.shape for a in arrays.values()}
-    if len(lengths) != 1 or len(next(iter(lengths))) != 1 or next(iter(lengths))[0] < 2:
-        raise PayloadError("reference accel, vel and disp must be 1-D arrays of one length")
-    if not all(np.all(np.isfinite(a)) for a in arrays.values()):
-        raise PayloadError("the reference holds NaN or infinite values")
-    rate = metadata.get("sample_rate_hz")
-    if not isinstance(rate, int | float) or abs(rate - sample_rate_hz) > 1e-9 * sample_rate_hz:
-        raise PayloadError(f"reference is at {rate} Hz but the loop runs at {sample_rate_hz} Hz")
-    for key in ("controller", "model"):
-        if not isinstance(metadata.get(key), str):
-            raise PayloadError(f"load metadata needs a string {key!r}")
-    return arrays, metadata
 
 
 class Daemon:
@@ -135,6 +116,7 @@ class Daemon:
         self.last_run: dict | None = None
         self.preflight_verdicts: dict = {}     # model name -> PreflightVerdict
         self.stopping = threading.Event()
+        self.lock_file = RigLock(self.run_dir / DAEMON_LOCK)
 
     # ------------------------------------------------------------------ processes
     def child_command(self, name: str) -> list[str]:
@@ -146,14 +128,22 @@ class Daemon:
         common = ["--samples", str(self.paths.samples), "--events", str(self.paths.events)]
         if name == "hardloop":
             args = [python, "-m", "nsbc_rt.service.hardloop", "--config", self.config_path,
-                    *common, "--control", str(self.paths.control)]
+                    *common, "--control", str(self.paths.control),
+                    "--lock", str(self.run_dir / HARDLOOP_LOCK),
+                    "--daemon-pid", str(os.getpid())]
         elif name == "telemetry":
             args = [python, "-m", "nsbc_rt.service.telemetry", *common, "--rig", self.rig,
                     "--control", str(self.paths.control), "--zenoh", self._zenoh_client_arg(),
-                    "--band", band_arg(self.config.metrics.band_hz)]
+                    "--band", band_arg(self.config.metrics.band_hz),
+                    "--daemon-pid", str(os.getpid())]
         else:
+            daemon = self.config.daemon
+            loop = self.children.get("hardloop")
             args = [python, "-m", "nsbc_rt.service.mcap_log", *common, "--out",
-                    str(self.run_dir), "--control", str(self.paths.control)]
+                    str(self.run_dir), "--control", str(self.paths.control),
+                    "--keep-runs", str(daemon.keep_runs), "--keep-bytes", str(daemon.keep_bytes),
+                    "--daemon-pid", str(os.getpid()),
+                    *(["--loop-pid", str(loop.pid)] if loop is not None else [])]
         return args
 
     def _spawn(self, name: str) -> subprocess.Popen:
@@ -165,19 +155,47 @@ class Daemon:
         return self.config.daemon.zenoh or str(self.config.daemon.port)
 
     def _cleanup_stale(self) -> None:
-        for path in (self.paths.samples, self.paths.events, self.paths.control):
+        """Remove shared memory a dead daemon left (only once no loop holds the rig)."""
+        for path in (self.paths.samples, self.paths.events, self.paths.control,
+                     self.paths.current_run):
             if path.exists():
                 print(f"nsbc-rt daemon: removing stale {path}", file=sys.stderr)
                 path.unlink()
 
+    def claim_rig(self) -> None:
+        """Take the rig: its run folder (0750) and the daemon's lock; no live loop on it.
+
+        Raises
+        ------
+        RigBusyError
+            If another daemon runs this rig, or the hard loop of a daemon that
+            died still runs (it ramps the table to zero and leaves by itself);
+            the message names the PID.
+        """
+        os.umask(0o027)
+        self.run_dir.mkdir(parents=True, exist_ok=True, mode=0o750)
+        os.chmod(self.run_dir, 0o750)
+        try:
+            self.lock_file.acquire()
+        except RigBusyError as exc:
+            raise RigBusyError(f"another daemon runs rig {self.rig!r} ({exc})") from None
+        loop_pid = lock_is_held(self.run_dir / HARDLOOP_LOCK)
+        if loop_pid is not None:
+            self.lock_file.release()
+            raise RigBusyError(
+                f"the hard loop of an earlier daemon (pid {loop_pid}) still runs rig "
+                f"{self.rig!r}; it brings the table to rest and leaves by itself: start "
+                "the daemon again once it has gone")
+
     def start_loop(self) -> None:
-        """Create the shared memory and start the hard loop (nothing else)."""
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        """Claim the rig, create the shared memory and start the hard loop (nothing else)."""
+        self.claim_rig()
         self._cleanup_stale()
         capacity = max(2, int(self.config.daemon.ring_seconds * self.config.sample_rate_hz))
         self.samples = SampleRing(self.paths.samples, capacity, create=True)
         self.events = EventRing(self.paths.events, 4096, create=True)
         self.control = cb.ControlBlock(self.paths.control, create=True)
+        self.control.set("daemon_pid", os.getpid())
         self._spawn("hardloop")
         self._wait_loop_ready()
 
@@ -231,9 +249,15 @@ class Daemon:
         return 0
 
     def stop(self) -> None:
-        """Ramp down if running, stop every process, remove the shared memory."""
-        notify("STOPPING=1")
+        """Ramp down if running, stop every process, remove the shared memory.
+
+        A daemon that never claimed the rig (another one, or a live loop, holds
+        it) touches nothing.
+        """
         self.stopping.set()
+        if not self.lock_file.held:
+            return
+        notify("STOPPING=1")
         if self.control is not None and self.children.get("hardloop") is not None:
             if self.children["hardloop"].poll() is None:
                 try:
@@ -258,9 +282,35 @@ class Daemon:
             self.paths.current_run.unlink()
         except FileNotFoundError:
             pass
+        self.lock_file.release()
 
     # ------------------------------------------------------------------ commands
+    def _halt(self, name: str, query) -> None:
+        """``stop`` / ``abort``: the priority channel first, then the reply.
+
+        Never refused, whatever the payload (a stop must always act), never
+        behind the command lock: the request goes into the control block
+        before anything else, then the reply waits (up to 1 s) for the loop
+        to have served it.
+        """
+        abort = name == "abort"
+        seq = self.control.request_halt(abort=abort)
+        deadline = time.monotonic() + 1.0
+        while not self.control.halt_served(seq, abort) and time.monotonic() < deadline:
+            time.sleep(0.0005)
+        state = State(self.control.get("state")).name
+        if self.control.halt_served(seq, abort):
+            reply = {"ok": True, "message": f"{name} served: the table is {state}"}
+        else:
+            reply = {"ok": False, "error": f"{name} requested but the hard loop did not serve "
+                                           "it within 1 s"}
+        reply["state"] = state
+        query.reply(query.key_expr, json.dumps(reply).encode())
+
     def _on_query(self, name: str, query) -> None:
+        if name in ("stop", "abort"):
+            self._halt(name, query)
+            return
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
             with self.lock:
@@ -271,7 +321,7 @@ class Daemon:
         except Exception as exc:  # a bad payload must never crash the daemon
             reply = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}
         reply["state"] = State(self.control.get("state")).name
-        query.reply(query.key_expr, json.dumps(reply).encode())
+        query.reply(query.key_expr, encode_reply(reply))  # <= 4 KB, one-line messages
 
     def _send(self, command: Command, argument: str = "") -> str:
         ok, message = self.control.send(int(command), argument)
@@ -280,18 +330,53 @@ class Daemon:
         return message
 
     def handle(self, name: str, payload: bytes) -> dict:
-        """Carry out one command; return the reply fields (raises on refusal)."""
+        """Carry out one command; return the reply fields (raises on refusal).
+
+        A refusal changes nothing and writes nothing: the payload
+        (:func:`~nsbc_rt.service.payloads.check_payload`) and then the hard loop's
+        state, read from the control block (refused with the state machine's
+        reason), are checked before anything is done.  ``stop`` and ``abort``
+        are never refused for their payload (a stop must always act).
+        """
+        if name not in COMMANDS:
+            raise PayloadError(f"unknown command (commands: {', '.join(COMMANDS)})")
+        if name not in ALWAYS_ACT:
+            check_payload(name, payload, self.config.daemon.max_load_bytes)
         if name == "status":
             return self.status()
+        command = {"load": Command.LOAD, "arm": Command.ARM, "disarm": Command.DISARM,
+                   "unload": Command.UNLOAD, "start": Command.START, "stop": Command.STOP,
+                   "abort": Command.ABORT, "clear": Command.CLEAR}[name]
+        if name not in ALWAYS_ACT:  # IllegalTransitionError, before any check or write
+            next_state(State(self.control.get("state")), command)
         if name == "load":
             return self._load(payload)
         if name == "start":
             return self._start()
         if name == "arm":
             self._preflight()
-        command = {"arm": Command.ARM, "disarm": Command.DISARM, "unload": Command.UNLOAD,
-                   "stop": Command.STOP, "abort": Command.ABORT, "clear": Command.CLEAR}[name]
-        return {"message": self._send(command)}
+            self._check_log_space()
+        message = self._send(command)
+        if name == "unload":
+            self.loaded = None
+        return {"message": message}
+
+    def _check_log_space(self) -> None:
+        """Refuse to arm unless the run folder can hold the run's log (plus a margin).
+
+        Then the previous run's ``log_fault`` (if any) is cleared: this run starts
+        with a log that can be written.  Raises LogSpaceError with the free space
+        and the needed size.
+        """
+        from nsbc_rt.service.diskspace import check_log_space
+
+        loaded = self.loaded
+        if not loaded:
+            return
+        manifest = Path(loaded["manifest"])
+        check_log_space(self.run_dir, self.config.sample_rate_hz, int(loaded["samples"]),
+                        manifest_bytes=manifest.stat().st_size if manifest.exists() else None)
+        self.control.set("log_fault", 0)
 
     def _preflight(self) -> None:
         """Refuse to arm NSBC with a model below the ``[preflight]`` margins (eq 19).
@@ -312,47 +397,68 @@ class Daemon:
             raise PayloadError(f"pre-flight: {cache[model].message}")
 
     def _load(self, payload: bytes) -> dict:
-        arrays, metadata = decode_load_payload(payload, self.config.sample_rate_hz)
+        """``load``: check everything, then write the plan and manifest, then LOAD.
+
+        Nothing is written before the payload
+        (:func:`~nsbc_rt.service.payloads.decode_load_payload`), the design and
+        the capability check have passed (:meth:`handle` has checked the
+        state).  If a write fails or the hard loop refuses the LOAD, what was
+        written is deleted and the run counter is put back; if the loop does
+        not answer, the files stay (it may still read the plan).
+        """
         config = self.config
+        arrays, metadata = decode_load_payload(payload, LoadLimits.from_config(config))
         mode, model = metadata["controller"], metadata["model"]
-        if mode not in DESIGN_MODES:  # OPEN_LOOP_MODE: identification (nsbc-rt identify)
-            raise PayloadError(f"controller must be one of {', '.join(DESIGN_MODES)}, "
-                               f"not {mode!r}")
         design = design_from_config(config, mode, model)  # ConfigError/ModelError: refused
         # the same check as load/simulate/run/record inspect (records/capability.py); open
         # loop, the reference is the drive itself and only the drive limits apply
         limits = drive_limits(config) if mode == OPEN_LOOP_MODE else table_limits(config)
         capability = check_capability(arrays["reference_accel"], arrays["reference_vel"],
                                       arrays["reference_disp"], limits,
-                                      float(metadata.get("scale", 1.0)))
+                                      float(metadata["scale"]))
         if not capability.fits:
             raise PayloadError(capability.message())
-        run_id = self._next_run_id()
-        run_dir = self.run_dir
-        plan = run_dir / f"run-{run_id}.plan.npz"
-        manifest_path = run_dir / f"run-{run_id}.manifest.json"
         packed = pack_design(design)
-        save_plan(plan, packed, arrays["reference_accel"], arrays["reference_vel"],
-                  arrays["reference_disp"])
-        manifest = {
-            "version": 1,
-            "rig": self.rig,
-            "run_id": run_id,
-            "sample_rate_hz": config.sample_rate_hz,
-            "config_path": config.path,
-            "config_toml": Path(config.path).read_text(),
-            "controller": mode,
-            "model": {"name": model, "num": design.model.num.tolist(),
-                      "den": design.model.den.tolist(), "delay_s": design.model.delay_s},
-            "design": {name: np.asarray(value).tolist() for name, value in packed.items()},
-            "record": metadata,
-            "reference": {name: value.tolist() for name, value in arrays.items()},
-        }
-        manifest_path.write_text(json.dumps(manifest))
-        message = self._send(Command.LOAD, str(plan))
+        counter = self.run_counter
+        run_id = self._next_run_id()
+        plan = self.run_dir / f"run-{run_id}.plan.npz"
+        manifest_path = self.run_dir / f"run-{run_id}.manifest.json"
+        written: list[Path] = []
+        try:
+            manifest = {
+                "version": 1,
+                "rig": self.rig,
+                "run_id": run_id,
+                "sample_rate_hz": config.sample_rate_hz,
+                "config_path": config.path,
+                "config_toml": Path(config.path).read_text(),
+                "controller": mode,
+                "model": {"name": model, "num": design.model.num.tolist(),
+                          "den": design.model.den.tolist(), "delay_s": design.model.delay_s},
+                "design": {name: np.asarray(value).tolist() for name, value in packed.items()},
+                "record": metadata,
+                "reference": {name: value.tolist() for name, value in arrays.items()},
+            }
+            text = json.dumps(manifest)
+            written.append(plan)
+            save_plan(plan, packed, arrays["reference_accel"], arrays["reference_vel"],
+                      arrays["reference_disp"])
+            written.append(manifest_path)
+            manifest_path.write_text(text)
+            message = self._send(Command.LOAD, str(plan))
+        except cb.CommandTimeoutError:
+            raise
+        except (NsbcError, OSError) as exc:
+            for path in written:
+                path.unlink(missing_ok=True)
+            self.run_counter = counter
+            if isinstance(exc, OSError):
+                raise NsbcError(f"cannot write run {run_id} in {self.run_dir}: "
+                                f"{exc.strerror or exc}") from exc
+            raise
         self.loaded = {"run_id": run_id, "manifest": str(manifest_path), "plan": str(plan),
                        "samples": int(arrays["reference_accel"].size), "controller": mode,
-                       "model": model, "scale": metadata.get("scale")}
+                       "model": model, "scale": metadata["scale"]}
         return {"message": message, **self.loaded}
 
     def _next_run_id(self) -> int:
@@ -364,11 +470,29 @@ class Daemon:
         return self.run_counter
 
     def _start(self) -> dict:
+        """``start``: the run info is the daemon's own (the loaded run), never a client's.
+
+        The "current run" file the logger reads is written before START and put
+        back as it was if the hard loop refuses.
+        """
         if self.loaded is None:  # the loop refuses it, with the state machine's reason
             return {"message": self._send(Command.START, "")}
         info = {"run_id": self.loaded["run_id"], "manifest": self.loaded["manifest"]}
-        self.paths.current_run.write_text(json.dumps(info))
-        message = self._send(Command.START, json.dumps(info))
+        current = self.paths.current_run
+        previous = current.read_text() if current.exists() else None
+        fd = os.open(current, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as file:
+            file.write(json.dumps(info))
+        try:
+            message = self._send(Command.START, json.dumps(info))
+        except cb.CommandTimeoutError:
+            raise  # unanswered, not refused: the loop may still start this run
+        except NsbcError:
+            if previous is None:
+                current.unlink(missing_ok=True)
+            else:
+                current.write_text(previous)
+            raise
         self.last_run = dict(self.loaded)
         return {"message": message, **self.loaded}
 
@@ -388,6 +512,10 @@ class Daemon:
             "fault_flags": flags,
             "faults": describe_flags(flags),
             "heartbeat": words.get("heartbeat"),
+            "log_fault": words.get("log_fault"),
+            "log_fault_text": os.strerror(words.get("log_fault")) if words.get("log_fault")
+            else "",
+            "longest_stall_ms": words.get("stall_ns") * 1e-6,
             "run_dir": str(self.run_dir),
             "last_run": self.last_run,
             "restarts": dict(self.restarts),

@@ -11,8 +11,14 @@ into the :class:`~nsbc_rt.rt.ring.EventRing`.  The telemetry and logger
 processes read those rings; this process never touches Zenoh, MCAP or the file
 system while RUNNING.
 
+The loop never outlives its daemon: it holds the rig's hard-loop lock
+(:class:`~nsbc_rt.service.lifeline.RigLock`) for its life, and the kernel
+sends it SIGHUP when the daemon dies (``PR_SET_PDEATHSIG``); then it ramps the
+table to zero with the abort bounds, leaves, and removes the rig's shared
+memory (nobody else is left to).  SIGTERM ramps down with the stop bounds.
+
 Run it as ``python -m nsbc_rt.service.hardloop --config FILE --samples PATH
---events PATH --control PATH`` (the daemon does).
+--events PATH --control PATH [--lock PATH --daemon-pid PID]`` (the daemon does).
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from nsbc_rt.rt.loop import apply_rt_hygiene, release_rt_hygiene
 from nsbc_rt.rt.plan import load_plan
 from nsbc_rt.rt.ring import EventRing, SampleRing
 from nsbc_rt.rt.states import Command, IllegalTransitionError
+from nsbc_rt.service.lifeline import RigBusyError, RigLock, die_with_parent
 
 
 class HardLoop:
@@ -70,6 +77,7 @@ class HardLoop:
         self.kernel = kernel
         self.shutdown = False
         self.sigterm = False
+        self.orphaned = False  # the daemon died (SIGHUP): abort, then leave
 
     def _push_event(self, event: dict) -> None:
         self.events.push(json.dumps(event).encode())
@@ -121,8 +129,7 @@ class HardLoop:
             executor.start(json.loads(argument) if argument else {})
             return f"run {executor.run_id} started"
         if command in (Command.STOP, Command.ABORT):
-            executor.stop(command)
-            return "ramping down"
+            return executor.stop(command)
         if command == Command.CLEAR:
             executor.clear()
             return "fault cleared"
@@ -139,6 +146,9 @@ class HardLoop:
         executor.start_clock()
         deadline = None if stop_after is None else time.monotonic() + stop_after
         while True:
+            if self.orphaned and not self.shutdown:  # the daemon died: abort, then leave
+                self.shutdown = True
+                executor.halt("the daemon died", abort=True)
             if self.sigterm:  # SIGTERM (main): ramp down if running, then leave
                 self.sigterm = False
                 self.shutdown = True
@@ -162,7 +172,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--samples", required=True)
     parser.add_argument("--events", required=True)
     parser.add_argument("--control", required=True)
+    parser.add_argument("--lock", default=None, help="the rig's hard-loop lock file")
+    parser.add_argument("--daemon-pid", type=int, default=None,
+                        help="the daemon: when it dies, abort and leave")
     args = parser.parse_args(argv)
+    orphaned = False
+    if args.daemon_pid is not None:  # before anything slow: the daemon may die meanwhile
+        orphaned = not die_with_parent(signal.SIGHUP, args.daemon_pid)
+    lock = RigLock(args.lock) if args.lock else None
+    if lock is not None:
+        try:
+            lock.acquire()
+        except RigBusyError as exc:
+            print(f"nsbc-rt hardloop: another hard loop runs this rig: {exc}", file=sys.stderr)
+            return 3
     config = load_config(args.config)
     samples = SampleRing(args.samples)
     events = EventRing(args.events)
@@ -170,12 +193,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     control.set("loop_pid", os.getpid())
     with open_configured_driver(config) as driver:
         loop = HardLoop(config, driver, samples, events, control)
-        loop.warm_up()
+        loop.orphaned = orphaned
 
         def on_term(signum, frame):  # SIGTERM: the loop ramps down (if running), then leaves
             loop.sigterm = True
 
+        def on_hangup(signum, frame):  # SIGHUP: the daemon died
+            loop.orphaned = True
+
         signal.signal(signal.SIGTERM, on_term)
+        signal.signal(signal.SIGHUP, on_hangup)
+        loop.warm_up()
         warnings = apply_rt_hygiene(config.realtime)
         for warning in warnings:
             print(f"nsbc-rt hardloop: warning: {warning}", file=sys.stderr)
@@ -184,9 +212,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             loop.run()
         finally:
             release_rt_hygiene(config.realtime)
+    if loop.orphaned:  # nobody else is left to remove the rig's shared memory
+        for path in (args.samples, args.events, args.control, args.samples + ".run.json"):
+            try:
+                os.unlink(path)
+            except FileNotFoundError:
+                pass
+        print("nsbc-rt hardloop: the daemon died; the table is at rest, the loop leaves",
+              file=sys.stderr)
     control.close()
     samples.close()
     events.close()
+    if lock is not None:
+        lock.release()
     return 0
 
 

@@ -1,10 +1,10 @@
 """MCAP logger of the hard loop's rings (:mod:`nsbc_rt.service.mcap_read` reads its files).
 
 The logger runs in its own process (``python -m nsbc_rt.service.mcap_log --samples RING
---events RING --out DIR``, or :func:`run_logger`). It attaches to the rings of
-:mod:`nsbc_rt.rt.ring`, polls them every 20 ms and writes one MCAP file per run. It never
-slows the producer down. If it falls more than the ring's capacity behind, it loses samples,
-and it counts them.
+--events RING --out DIR [--control BLOCK]``, or :func:`run_logger`). It attaches to the
+rings of :mod:`nsbc_rt.rt.ring`, polls them every 20 ms and writes one MCAP file per run.
+It never slows the producer down. If it falls more than the ring's capacity behind, it loses
+samples, and it counts them.
 
 Protocol. The event ring carries UTF-8 JSON objects. ``run_start`` (``run_id``,
 ``sample_rate_hz``, ``manifest``, optionally ``t0_unix_ns``) opens a run; the sample ring's
@@ -37,18 +37,30 @@ in D (100 Hz) carrying the maximum latencies over those D samples. ``/nsbc/event
 ``log_time`` is ``t0 + k/fs``; for a block it is the time of its first sample.
 
 Durability. Chunks are compressed (zstd by default) and closed at ``chunk_size`` (256 KiB)
-or at most ``max_chunk_age_s`` (1 s) after the last one. The file is flushed after every
-poll. After a SIGKILL, the file is readable up to its last complete chunk
+or at most ``max_chunk_age_s`` (0.5 s) after the last one. The file is flushed after every
+poll, and synced to the disk (``fdatasync``) at most every ``sync_s`` (1 s) after a chunk.
+After a SIGKILL, the file is readable up to its last complete chunk
 (:func:`~nsbc_rt.service.mcap_read.read_run` tolerates the missing footer and a truncated
-tail). A restarted logger finds the run's earlier parts. It reads only their last chunks,
-then opens a new part at the sample after the last one on disk, so the parts together hold
-every sample exactly once. For that, the ring must hold more than ``max_chunk_age_s`` plus
-the restart time.
+tail), and ``nsbc-rt log recover`` (:mod:`nsbc_rt.service.log_recover`) turns it into a
+finished MCAP file for any reader. A restarted logger finds the run's earlier parts. It
+reads only their last chunks, then opens a new part at the sample after the last one on
+disk, so the parts together hold every sample exactly once. For that, the ring must hold
+more than ``max_chunk_age_s`` plus the restart time. A part number already taken on disk
+(a part another logger left, readable or not) is never reused.
+
+Write errors. When writing a part fails (ENOSPC, EIO, any ``OSError``), the logger writes
+the errno into the control block's ``log_fault`` (with ``--control``), logs one line, closes
+the file and writes nothing more of that run, but keeps consuming the rings. The next
+``run_start`` opens a new file; once its header is written, ``log_fault`` goes back to 0.
+
+Retention. With ``keep_runs`` / ``keep_bytes``, the logger prunes the oldest runs' files
+after each run's log is closed (:mod:`nsbc_rt.service.retention`).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import fcntl
 import json
 import logging
@@ -65,9 +77,13 @@ from typing import Any
 import numpy as np
 
 from nsbc_rt.errors import NsbcError
+from nsbc_rt.rt.control_block import ControlBlock
 from nsbc_rt.rt.ring import F_SAMPLE, FIELD_INDEX, EventRing, SampleRing
+from nsbc_rt.service import retention
+from nsbc_rt.service.lifeline import DaemonWatch
 from nsbc_rt.service.mcap_part import (  # noqa: F401 - re-exported for the logger's users
     COMPRESSION,
+    PART_NAME,
     LogError,
     _Decimator,
     _parse_event,
@@ -75,6 +91,8 @@ from nsbc_rt.service.mcap_part import (  # noqa: F401 - re-exported for the logg
     _resume_point,
     _Run,
     encode_block,
+    fresh_base,
+    next_part_number,
     sample_block_msgdef,
 )
 from nsbc_rt.service.mcap_read import (
@@ -110,22 +128,48 @@ class McapLogger:
         Longest time samples stay in memory before their chunk is written [s].
     compression
         ``"zstd"``, ``"lz4"`` or ``"none"``.
+    sync_s
+        Shortest time between two ``fdatasync`` of the part, after a chunk was written [s];
+        0 never syncs before the part is closed.
+    control_path
+        File of the :class:`~nsbc_rt.rt.control_block.ControlBlock` (attached, never
+        created): the logger keeps its write error in ``log_fault`` (an errno, 0 while the
+        log is well). None: no control block.
+    keep_runs, keep_bytes
+        Retention (:func:`nsbc_rt.service.retention.prune_runs`) after each run's log is
+        closed: the most runs [-] and bytes [bytes] of run files ``out_dir`` keeps; None
+        for no limit.
+
+    Raises
+    ------
+    LogError
+        An unknown compression, a size or limit below 1, or ``schemas/`` that do not match
+        the ring's fields.
     """
 
     def __init__(self, ring_path: str | Path, events_path: str | Path, out_dir: str | Path, *,
                  block_size: int = 50, decimated_rate_hz: float = 100.0,
-                 chunk_size: int = 256 * 1024, max_chunk_age_s: float = 1.0,
-                 compression: str = "zstd"):
+                 chunk_size: int = 256 * 1024, max_chunk_age_s: float = 0.5,
+                 compression: str = "zstd", sync_s: float = 1.0,
+                 control_path: str | Path | None = None, keep_runs: int | None = None,
+                 keep_bytes: int | None = None):
         if compression not in COMPRESSION:
             raise LogError(f"unknown compression {compression!r} (zstd, lz4 or none)")
         if block_size < 1 or decimated_rate_hz <= 0:
             raise LogError("block_size and decimated_rate_hz must be positive")
+        if any(v is not None and v < 1 for v in (keep_runs, keep_bytes)):
+            raise LogError(f"keep_runs and keep_bytes must be >= 1, not {keep_runs}, "
+                           f"{keep_bytes}")
+        sample_block_msgdef()  # LogError now, not at the first run, if the schemas are off
         self.ring_path, self.events_path = Path(ring_path), Path(events_path)
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.opts = {"block_size": block_size, "decimated_rate_hz": decimated_rate_hz,
                      "chunk_size": chunk_size, "max_chunk_age_s": max_chunk_age_s,
-                     "compression": compression}
+                     "compression": compression, "sync_s": sync_s}
+        self.control_path = None if control_path is None else Path(control_path)
+        self.control: ControlBlock | None = None
+        self.keep_runs, self.keep_bytes = keep_runs, keep_bytes
         self.samples: SampleRing | None = None
         self.events: EventRing | None = None
         self.run: _Run | None = None
@@ -133,6 +177,8 @@ class McapLogger:
         self.cursor = self.ev_cursor = 0
         self.idle: deque = deque(maxlen=256)  # events between runs, written into the next run
         self.files: list[Path] = []
+        self.log_fault = 0  # the errno of the last write error, 0 once a part was written
+        self._opening: Path | None = None
         self._inodes: tuple[int, int] | None = None
         self._next_check = 0.0
 
@@ -144,18 +190,56 @@ class McapLogger:
             self.samples = SampleRing(self.ring_path)
             self.events = EventRing(self.events_path)
             self._inodes = (os.stat(self.ring_path).st_ino, os.stat(self.events_path).st_ino)
-            return True
         except (FileNotFoundError, ValueError) as exc:
             log.debug("rings not ready: %s", exc)
             self.detach()
             return False
+        self._attach_control()
+        return True
+
+    def _attach_control(self) -> None:
+        if self.control_path is None or self.control is not None:
+            return
+        try:
+            self.control = ControlBlock(self.control_path)
+        except (OSError, ValueError) as exc:
+            log.warning("control block %s: %s; write errors are not reported in log_fault",
+                        self.control_path, exc)
+            self.control_path = None  # warned once; the logger goes on without it
 
     def detach(self) -> None:
-        """Unmap the rings (never unlinks them)."""
-        for ring in (self.samples, self.events):
+        """Unmap the rings and the control block (never unlinks them)."""
+        for ring in (self.samples, self.events, self.control):
             if ring is not None:
                 ring.close()
-        self.samples = self.events = None
+        self.samples = self.events = self.control = None
+
+    # -- write errors
+    def _set_fault(self, code: int) -> None:
+        """Keep ``code`` (an errno, or 0) in the control block's ``log_fault``."""
+        self.log_fault = code
+        if self.control is not None:
+            self.control.set("log_fault", code)
+
+    def _write_failed(self, exc: OSError, part: _PartWriter | None = None) -> None:
+        """A write of ``part`` (default: the current part) failed: report it in one line
+        and in ``log_fault``, close the file, skip the rest of the run.
+
+        The logger goes on consuming the rings; the next ``run_start`` opens a new file.
+        """
+        if part is None:
+            part, self.part = self.part, None
+        path = part.path if part is not None else self._opening
+        self._opening = None
+        code = exc.errno if exc.errno else errno.EIO
+        self._set_fault(code)
+        if part is not None:
+            part.abandon()
+        run = part.run if part is not None else self.run
+        what = f"run {run.run_id}" if run is not None else "log"
+        log.error("%s: writing %s failed: %s (errno %d); the rest of this run is not logged, "
+                  "log_fault = %d; the next run_start opens a new file", what, path,
+                  exc.strerror or exc, code, code)
 
     def _rings_ok(self) -> bool:
         """False once the rings were removed or replaced (a new daemon: this logger is done)."""
@@ -204,18 +288,22 @@ class McapLogger:
         if run is None or any(p.ended for p in prev):
             self.ev_cursor = ev.write_count  # nothing to resume: wait for the next run
             return
-        if prev:
-            run.base = re.sub(r"_part\d+$", "", prev[0].path.stem)
-            run.t0_ns, run.t0_source = int(prev[0].run["t0_unix_ns"]), "previous_part"
-            points = [_resume_point(p) for p in prev]
-            first, ev_next = max(s for s, _ in points), max(e for _, e in points)
-            self.ev_cursor = ev_next if ev_next <= ev.write_count else oldest
-            self._open(run, max(int(p.run.get("part", 1)) for p in prev) + 1, first,
-                       [p.path.name for p in prev])
-        else:
-            run.base = self._fresh_base(run.run_id)
-            self.ev_cursor = start_seq if start_seq is not None else oldest
-            self._open(run, 1, 0, [])
+        try:
+            if prev:
+                run.base = re.sub(r"_part\d+$", "", prev[0].path.stem)
+                run.t0_ns, run.t0_source = int(prev[0].run["t0_unix_ns"]), "previous_part"
+                points = [_resume_point(p) for p in prev]
+                first, ev_next = max(s for s, _ in points), max(e for _, e in points)
+                self.ev_cursor = ev_next if ev_next <= ev.write_count else oldest
+                self._open(run, next_part_number(self.out_dir, run.base), first,
+                           [p.path.name for p in prev])
+            else:
+                run.base = fresh_base(self.out_dir, run.run_id)
+                self.ev_cursor = start_seq if start_seq is not None else oldest
+                self._open(run, 1, 0, [])
+        except OSError as exc:
+            self._write_failed(exc)
+            return
         log.info("resuming run %d in %s from sample %d", run.run_id, self.part.path.name,
                  self.cursor)
 
@@ -223,6 +311,8 @@ class McapLogger:
         """Parts on disk of ``run`` (same run key), of its latest base name."""
         parts: dict[str, list[LogPart]] = {}
         for path in self.out_dir.glob(f"run_{run.run_id:06d}*.mcap"):
+            if not PART_NAME.fullmatch(path.stem):
+                continue  # e.g. a file written by nsbc-rt log recover
             try:
                 part = read_part(path, tail=True)
             except (LogReadError, OSError, struct.error):
@@ -236,26 +326,38 @@ class McapLogger:
             return int(m.group(1)) if m else 1
         return parts[max(parts, key=rank)]
 
-    def _fresh_base(self, run_id: int) -> str:
-        n = 1
-        while True:
-            base = f"run_{run_id:06d}" + (f"-{n}" if n > 1 else "")
-            if not (self.out_dir / f"{base}.mcap").exists() and not any(
-                    self.out_dir.glob(f"{base}_part*.mcap")):
-                return base
-            n += 1
-
     def _open(self, run: _Run, part_no: int, first: int, previous: list[str]) -> None:
+        """Open part ``part_no`` of ``run`` from sample ``first``; a name already taken
+        (a part left by an earlier logger) moves on to the next free one.
+
+        Raises
+        ------
+        OSError
+            The file cannot be written; ``self.run`` is ``run`` and ``self.part`` None, so
+            the run is skipped.
+        """
         ring = self.samples
         if run.t0_ns is None:
             count = ring.write_count if ring.run_id == run.run_id else 0
             run.t0_ns = time.time_ns() - round(count * 1e9 / run.sample_rate_hz)
             run.t0_source = "estimated"
-        path = self.out_dir / (f"{run.base}.mcap" if part_no == 1 else
-                               f"{run.base}_part{part_no}.mcap")
-        self.part = _PartWriter(path, run, part_no, first, self.opts)
+        self.run, self.cursor, self.part = run, first, None
+        while True:
+            path = self.out_dir / (f"{run.base}.mcap" if part_no == 1 else
+                                   f"{run.base}_part{part_no}.mcap")
+            self._opening = path
+            try:
+                self.part = _PartWriter(path, run, part_no, first, self.opts)
+                break
+            except FileExistsError:
+                log.warning("%s exists already (left by an earlier logger): not touched",
+                            path.name)
+                if part_no == 1:
+                    run.base = fresh_base(self.out_dir, run.run_id)
+                else:
+                    part_no = next_part_number(self.out_dir, run.base)
+        self._opening = None
         self.files.append(path)
-        self.run, self.cursor = run, first
         if previous:
             self.part.note("part", part=part_no, first_sample=first, previous_parts=previous)
         for message in self.part.pending_errors:
@@ -263,12 +365,29 @@ class McapLogger:
         for seq, ev, data, t in self.idle:
             self.part.event(ev, data, seq + 1, t)
         self.idle.clear()
+        self.part.file.flush()
+        if self.log_fault:
+            log.info("run %d: %s is written; log_fault cleared", run.run_id, path.name)
+            self._set_fault(0)
         log.info("run %d: writing %s", run.run_id, path)
 
     def _close_run(self, reason: str, run_end: dict | None = None) -> None:
-        if self.part is not None:
-            self.part.close(reason, run_end)
+        part, run = self.part, self.run
         self.part = self.run = None
+        if part is not None:
+            try:
+                part.close(reason, run_end)
+            except OSError as exc:
+                self._write_failed(exc, part)
+        if run is not None:
+            self._prune(run.run_id)
+
+    def _prune(self, run_id: int) -> None:
+        """Apply the retention policy, keeping run ``run_id`` (whose log just closed)."""
+        if self.keep_runs is None and self.keep_bytes is None:
+            return
+        retention.prune_runs(self.out_dir, keep_runs=self.keep_runs,
+                             keep_bytes=self.keep_bytes, protect=(run_id,))
 
     # -- polling
     def poll(self) -> bool:
@@ -276,9 +395,12 @@ class McapLogger:
         are gone."""
         if not self._rings_ok():
             return False
-        self._drain()
-        if self.part is not None:
-            self.part.flush()
+        try:
+            self._drain()
+            if self.part is not None:
+                self.part.flush()
+        except OSError as exc:
+            self._write_failed(exc)
         return True
 
     def _drain(self) -> None:
@@ -304,10 +426,14 @@ class McapLogger:
                 run = None
             if run is not None and (self.run is None or run.key != self.run.key):
                 self._close_run(f"new run_start (run {run.run_id})")
-                run.base = self._fresh_base(run.run_id)
+                run.base = fresh_base(self.out_dir, run.run_id)
                 self._open(run, 1, 0, [])
-        if self.part is None:
+        if self.run is None:
             self.idle.append((seq, ev, data, time.time_ns()))
+            return
+        if self.part is None:  # this run's log failed: its events are not written
+            if kind == "run_end" and ev.get("run_id") == self.run.run_id:
+                self._close_run("run_end")
             return
         if kind == "run_end" and ev.get("run_id") == self.run.run_id:
             self._pull()
@@ -326,11 +452,15 @@ class McapLogger:
             return
         if ring.run_id != run.run_id:
             if run.seen_in_ring:
-                self.part.note("error", message=f"sample ring reset to run {ring.run_id} "
-                                                "without run_end")
+                if self.part is not None:
+                    self.part.note("error", message=f"sample ring reset to run {ring.run_id} "
+                                                    "without run_end")
                 self._close_run("ring reset")
             return
         run.seen_in_ring = True
+        if self.part is None:  # this run's log failed: keep up with the ring, write nothing
+            self.cursor = max(self.cursor, ring.write_count)
+            return
         rows, nxt, dropped = ring.read(self.cursor)
         if ring.run_id != run.run_id:
             return  # reset while we copied: these rows may be the next run's
@@ -348,7 +478,10 @@ class McapLogger:
     def close(self, reason: str = "logger stopped") -> None:
         """Write what the rings still hold, finish the open file, detach."""
         if self.part is not None and self.samples is not None:
-            self._drain()
+            try:
+                self._drain()
+            except OSError as exc:
+                self._write_failed(exc)
         self._close_run(reason)
         self.detach()
 
@@ -409,19 +542,22 @@ class _SignalFlag:
     """A stop flag a signal handler may set (``threading.Event.set`` takes a lock the
     interrupted thread may hold); ``wait`` sleeps, so stopping takes up to one poll."""
 
-    def __init__(self) -> None:
+    def __init__(self, lifeline: DaemonWatch | None = None) -> None:
         self.flag = False
+        self.lifeline = lifeline
 
     def set(self, *_: Any) -> None:
         self.flag = True
 
     def is_set(self) -> bool:
+        if not self.flag and self.lifeline is not None and self.lifeline.ended():
+            self.flag = True
         return self.flag
 
     def wait(self, timeout: float) -> bool:
-        if not self.flag:
+        if not self.is_set():
             time.sleep(timeout)
-        return self.flag
+        return self.is_set()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -438,22 +574,35 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--block-size", type=int, default=50, help="samples per message")
     parser.add_argument("--decimated-hz", type=float, default=100.0)
     parser.add_argument("--chunk-kib", type=int, default=256)
-    parser.add_argument("--max-chunk-age", type=float, default=1.0, help="[s]")
+    parser.add_argument("--max-chunk-age", type=float, default=0.5, help="[s]")
     parser.add_argument("--compression", choices=sorted(COMPRESSION), default="zstd")
+    parser.add_argument("--sync", type=float, default=1.0, metavar="S",
+                        help="fdatasync the part at most every S seconds, 0: only at its end")
+    parser.add_argument("--keep-runs", type=int, default=None,
+                        help="after each run, prune the oldest runs beyond this many")
+    parser.add_argument("--keep-bytes", type=int, default=None,
+                        help="after each run, prune the oldest runs beyond this many bytes")
     parser.add_argument("--poll-ms", type=float, default=20.0)
     parser.add_argument("--attach-timeout", type=float, default=None, help="[s]")
+    parser.add_argument("--daemon-pid", type=int, default=None,
+                        help="when this process (the daemon) and --loop-pid have died, "
+                             "drain the rings and leave")
+    parser.add_argument("--loop-pid", type=int, default=None, help="the hard loop")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="mcap_log: %(levelname)s %(message)s")
-    stop = _SignalFlag()
+    stop = _SignalFlag(None if args.daemon_pid is None else
+                       DaemonWatch(args.daemon_pid, args.loop_pid))
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, stop.set)
     try:
         run_logger(args.samples, args.events, args.out, stop, poll_s=args.poll_ms / 1e3,
                    attach_timeout_s=args.attach_timeout, block_size=args.block_size,
                    decimated_rate_hz=args.decimated_hz, chunk_size=args.chunk_kib * 1024,
-                   max_chunk_age_s=args.max_chunk_age, compression=args.compression)
+                   max_chunk_age_s=args.max_chunk_age, compression=args.compression,
+                   sync_s=args.sync, control_path=args.control, keep_runs=args.keep_runs,
+                   keep_bytes=args.keep_bytes)
     except NsbcError as exc:
         print(f"mcap_log: {exc}", file=sys.stderr)
         return exc.exit_code

@@ -1,8 +1,9 @@
-"""One MCAP file of a run: the encoding of sample blocks and the part writer.
+"""One MCAP file of a run: the encoding of sample blocks, the part names and the part writer.
 
 :class:`_PartWriter` writes one part file of a run (metadata, attachments,
 sample blocks, decimated samples, events) for the logger of
-:mod:`nsbc_rt.service.mcap_log`, which documents the file layout.  Not
+:mod:`nsbc_rt.service.mcap_log`, which documents the file layout;
+:func:`fresh_base` and :func:`next_part_number` pick names no file has.  Not
 real-time: it runs in the logger process.
 """
 
@@ -115,6 +116,32 @@ def _resume_point(part: LogPart) -> tuple[int, int]:
     return next_sample, max(seqs, default=0)
 
 
+# ---------------------------------------------------------------- file names
+
+#: names of the parts the logger writes: ``run_<id:06d>[-<n>][_part<k>]`` (stem)
+PART_NAME = re.compile(r"run_\d{6,}(?:-\d+)?(?:_part\d+)?")
+
+
+def fresh_base(out_dir: Path, run_id: int) -> str:
+    """The first base name of run ``run_id`` with no part in ``out_dir``: ``run_<id:06d>``,
+    then ``run_<id:06d>-2`` ... (a reused run id)."""
+    n = 1
+    while True:
+        base = f"run_{run_id:06d}" + (f"-{n}" if n > 1 else "")
+        if not (out_dir / f"{base}.mcap").exists() and not any(
+                out_dir.glob(f"{base}_part*.mcap")):
+            return base
+        n += 1
+
+
+def next_part_number(out_dir: Path, base: str) -> int:
+    """One more than the highest part number of ``base`` in ``out_dir``, readable or not."""
+    numbers = [1 if m.group(1) is None else int(m.group(1))
+               for p in out_dir.glob(f"{base}*.mcap")
+               if (m := re.fullmatch(re.escape(base) + r"(?:_part(\d+))?", p.stem))]
+    return max(numbers, default=0) + 1
+
+
 # ---------------------------------------------------------------- writing
 
 @dataclass
@@ -168,7 +195,12 @@ class _Decimator:
 
 
 class _PartWriter:
-    """One MCAP part file being written."""
+    """One MCAP part file being written.
+
+    The file is created with ``O_EXCL`` (``FileExistsError`` if the name is taken). Every
+    method that writes may raise ``OSError`` (disk full, I/O error); the part is then
+    finished: :meth:`abandon` closes the file and leaves on disk what the OS holds.
+    """
 
     def __init__(self, path: Path, run: _Run, part: int, first_sample: int, opts: dict):
         self.path, self.run = path, run
@@ -181,9 +213,19 @@ class _PartWriter:
         self.unflushed, self.last_flush = 0, time.monotonic()
         self.event_seq = 0  # events consumed when the last block was written
         self.pending_errors: list[str] = []  # problems to note once the channels exist
-        fs = run.sample_rate_hz
-        self.decimate = _Decimator(max(1, round(fs / opts["decimated_rate_hz"])))
-        self.file = open(path, "xb")  # noqa: SIM115 - closed in close()
+        self.decimate = _Decimator(max(1, round(run.sample_rate_hz / opts["decimated_rate_hz"])))
+        self.sync_s = opts.get("sync_s", 0.0)
+        self.last_sync = time.monotonic()
+        self.file = open(path, "xb")  # noqa: SIM115 - closed in close() or abandon()
+        try:
+            self._start(part, first_sample, opts)
+        except BaseException:
+            self.abandon()
+            raise
+
+    def _start(self, part: int, first_sample: int, opts: dict) -> None:
+        """Header, metadata, attachments, schemas and channels; flushed to the OS."""
+        run, fs = self.run, self.run.sample_rate_hz
         w = self.writer = Writer(self.file, chunk_size=opts["chunk_size"],
                                  compression=COMPRESSION[opts["compression"]])
         w.start(profile="", library=f"nsbc-rt mcap_log ({FORMAT})")
@@ -294,7 +336,18 @@ class _PartWriter:
         self.unflushed += 1
 
     def flush(self) -> None:
-        """Push finished chunks to the OS; close the open chunk when it is old enough."""
+        """Push finished chunks to the OS; close the open chunk when it is old enough.
+
+        With ``sync_s`` > 0, the file's data also goes to the disk (``fdatasync``) after a
+        chunk was written, at most once every ``sync_s`` seconds: a power cut then loses
+        at most about ``max_chunk_age_s + sync_s`` of samples, and a file system that only
+        finds out at write-back that it is full reports it here.
+
+        Raises
+        ------
+        OSError
+            The write or the sync failed (ENOSPC, EIO ...); the part cannot go on.
+        """
         now = time.monotonic()
         if self.pending.shape[0] or self.unflushed:
             if now - self.last_flush >= self.max_age:
@@ -302,6 +355,9 @@ class _PartWriter:
                     self._block(self.pending.shape[0])
                 self.writer.flush()  # ends the chunk and flushes the file
                 self.unflushed, self.last_flush = 0, now
+                if self.sync_s > 0 and now - self.last_sync >= self.sync_s:
+                    os.fdatasync(self.file.fileno())
+                    self.last_sync = now
                 return
         self.file.flush()
 
@@ -324,5 +380,13 @@ class _PartWriter:
         self.file.close()
         log.info("%s closed (%s): %d samples, %d dropped", self.path.name, reason,
                  self.written, self.dropped)
+
+    def abandon(self) -> None:
+        """Close the file after a write error, writing nothing more (what the OS already
+        holds stays: ``nsbc-rt log recover`` reads it)."""
+        try:
+            self.file.close()  # flushes the buffer: fails again on a full disk, closes anyway
+        except OSError:
+            pass
 
 

@@ -5,6 +5,8 @@ per sample field, each sample once, with the manifest and the events. :func:`rea
 one part file. It tolerates a missing footer and a truncated last chunk (logger killed), and
 with ``tail`` it decodes only the last chunks, which is what a restarted logger needs to
 resume a run. :func:`decode_block` decodes one ``/nsbc/samples`` message.
+:func:`scan_records` walks a file's top-level records by their length fields, which is how
+these functions and :mod:`nsbc_rt.service.log_recover` find the complete ones.
 
 The format's constants (:data:`FORMAT`, the topics, :data:`SCHEMA_DIR`) are defined here: the
 logger reads earlier parts to resume a run, so it imports from this module and never the
@@ -59,9 +61,25 @@ def decode_block(data: bytes) -> np.ndarray:
     return np.frombuffer(data, "<f8", offset=4).reshape(N_FIELDS, n + 1)[:, 1:].T.copy()
 
 
-def _index(f: io.BufferedReader) -> tuple[list[tuple[int, int, int]], bool]:
-    """``[(opcode, body offset, length)]`` of the complete records, and whether the file
-    lacks its footer (writer killed or file truncated)."""
+def scan_records(f: io.BufferedReader) -> tuple[list[tuple[int, int, int]], int, bool]:
+    """Walk the top-level records of an MCAP file by their length fields.
+
+    Returns
+    -------
+    records
+        ``[(opcode, body offset [bytes], body length [bytes])]`` of the complete records,
+        in file order, up to the footer.
+    end
+        Offset just past the last complete record [bytes]; what follows it, up to the end
+        of the file, is a record cut short (writer killed, disk full, file truncated).
+    complete
+        Whether the file ends with its footer and closing magic.
+
+    Raises
+    ------
+    LogReadError
+        If the file does not start with the MCAP magic.
+    """
     size = os.fstat(f.fileno()).st_size
     f.seek(0)
     if f.read(8) != _MAGIC:
@@ -76,8 +94,8 @@ def _index(f: io.BufferedReader) -> tuple[list[tuple[int, int, int]], bool]:
         pos += 9 + length
         if opcode == Opcode.FOOTER:
             f.seek(pos)
-            return records, f.read(8) != _MAGIC
-    return records, True
+            return records, pos, f.read(8) == _MAGIC
+    return records, pos, False
 
 
 def _body(f: io.BufferedReader, offset: int, length: int) -> ReadDataStream:
@@ -154,7 +172,8 @@ def read_part(path: str | Path, *, tail: bool = False) -> LogPart:
     """
     part = LogPart(Path(path))
     with open(path, "rb") as f:
-        index, part.truncated = _index(f)
+        index, _, complete = scan_records(f)
+        part.truncated = not complete
         chunks = []
         for opcode, offset, length in index:
             if opcode == Opcode.METADATA:
@@ -205,7 +224,9 @@ def read_run(paths: str | Path | Iterable[str | Path], *, siblings: bool = True)
     Parameters
     ----------
     paths
-        One part (its sibling parts are added when ``siblings``) or the list of parts.
+        One part (its sibling parts are added when ``siblings``; a sibling that is not a
+        readable part, e.g. one a logger left empty on a full disk, is skipped and named
+        in ``skipped_parts``) or the list of parts.
 
     Returns
     -------
@@ -216,11 +237,22 @@ def read_run(paths: str | Path | Iterable[str | Path], *, siblings: bool = True)
         0 to the run_end's ``samples``, or to the last sample), ``dropped_reported`` (the
         sum of the logger's ``logger_dropped`` events), ``duplicates``, ``run_id``,
         ``sample_rate_hz``, ``t0_unix_ns``, ``run_end`` (event or None), ``complete`` (the
-        run_end is on file), ``parts`` (paths) and ``truncated`` (one bool per part).
+        run_end is on file), ``parts`` (paths), ``truncated`` (one bool per part) and
+        ``skipped_parts`` (paths).
     """
-    if isinstance(paths, (str, Path)):
-        paths = run_parts(paths) if siblings else [Path(paths)]
-    parts = [read_part(p) for p in paths]
+    skipped: list[str] = []
+    if isinstance(paths, (str, Path)) and siblings:
+        given, parts = Path(paths), []
+        for p in run_parts(given):
+            try:
+                parts.append(read_part(p))
+            except (LogReadError, OSError, struct.error):
+                if p == given:
+                    raise
+                skipped.append(str(p))  # e.g. left empty by a logger on a full disk
+    else:
+        parts = [read_part(p) for p in ([Path(paths)] if isinstance(paths, (str, Path))
+                                        else paths)]
     if not parts:
         raise LogReadError("no log part to read")
     keys = {p.run.get("run_key") for p in parts}
@@ -252,5 +284,5 @@ def read_run(paths: str | Path | Iterable[str | Path], *, siblings: bool = True)
         sample_rate_hz=float(run.get("sample_rate_hz", "nan")),
         t0_unix_ns=int(run.get("t0_unix_ns", 0)), run_end=run_end,
         complete=run_end is not None, parts=[str(p.path) for p in parts],
-        truncated=[p.truncated for p in parts])
+        truncated=[p.truncated for p in parts], skipped_parts=skipped)
     return out

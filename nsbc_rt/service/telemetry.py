@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import secrets
 import signal
 import sys
@@ -46,6 +47,7 @@ from nsbc_rt.rt import control_block as cb
 from nsbc_rt.rt.ring import FIELD_INDEX, SAMPLE_FIELDS, EventRing, SampleRing
 from nsbc_rt.rt.states import State
 from nsbc_rt.service import zenoh_config as zc
+from nsbc_rt.service.lifeline import die_with_parent
 from nsbc_rt.service.telemetry_codec import (
     ENCODING_VERSION,
     JSON_ENCODING,
@@ -489,6 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
                              f"{band_arg(DEFAULT_BAND_HZ)})")
     parser.add_argument("--window-s", type=float, default=2.0,
                         help="window of the latency percentiles [s]")
+    parser.add_argument("--daemon-pid", type=int, default=None,
+                        help="leave when this process (the daemon) dies")
     return parser
 
 
@@ -498,10 +502,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
 
     def on_signal(signum, frame) -> None:
+        if args.daemon_pid is not None and os.getppid() != args.daemon_pid:
+            # the daemon (the Zenoh router this process talks to) died: nothing to finish,
+            # and zenoh's threads can hold a normal exit for many seconds
+            os._exit(0)
         stop.set()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    if args.daemon_pid is not None and not die_with_parent(signal.SIGTERM, args.daemon_pid):
+        return 0  # the daemon died before this process could watch it
     try:
         run_until_stopped(
             lambda: run_telemetry(args.samples, args.events, args.rig, args.zenoh, stop,

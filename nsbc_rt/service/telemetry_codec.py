@@ -34,7 +34,7 @@ FIELD_UNITS = {
     "reference_vel": "m/s", "reference_disp": "m", "table_accel": "m/s^2", "table_disp": "m",
     "model_accel": "m/s^2", "sigma": "m/s^2", "drive": "m", "u_r": "m", "u_sigma": "m",
     "u_e": "m", "wake_latency_us": "us", "compute_us": "us", "fault_flags": "-",
-    "overruns": "-",
+    "overruns": "-", "cycle_start_s": "s",
 }
 TELEMETRY_ENCODING = "application/octet-stream;nsbc.telemetry.v1"
 JSON_ENCODING = "application/json"
