@@ -410,13 +410,17 @@ def test_a_run_folder_too_small_refuses_the_arm_with_free_and_needed(tmp_path):
             client = rig.up(proc)
             payload = _payload(rig.config_path, None, 0.5)
             assert client.request("load", payload)["ok"]
-            listing = sorted(p.name for p in (tmp_path / "rig" / "runs").rglob("*"))
+            def listing() -> list[str]:   # what commands write (not the processes' locks)
+                return sorted(p.name for p in (tmp_path / "rig" / "runs").rglob("*")
+                              if not p.name.startswith("."))
+
+            before = listing()
             with pytest.raises(CommandRefusedError) as refused:
                 client.request("arm")
             text = str(refused.value)
             assert "MiB free" in text and "needed" in text, text
             assert client.request("status")["state"] == "LOADED"       # nothing changed
-            assert sorted(p.name for p in (tmp_path / "rig" / "runs").rglob("*")) == listing
+            assert listing() == before
             client.close()
             _stop_daemon(rig, proc)
     finally:
