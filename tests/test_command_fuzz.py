@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import paper_daemon
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from nsbc_rt.config import load_config
@@ -645,6 +645,9 @@ def test_a_refused_load_in_loaded_keeps_the_loaded_run(fuzzed) -> None:
         @given(name=st.sampled_from(["load", "load", "arm", "start", "disarm", "clear",
                                      "status"]),
                payload=st.one_of(any_bytes(), bad_archives()))
+        @example(name="load", payload=b"PK\x05\x06")   # every command of the claim, at least
+        @example(name="arm", payload=b"{}")             # once, whatever the draw
+        @example(name="start", payload=b'{"run_id": 1}')
         def fuzz(name: str, payload: bytes) -> None:
             fuzzed.check_refused(fuzzed.ask(name, payload))
             sent.append(name)

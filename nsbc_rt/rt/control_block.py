@@ -20,45 +20,19 @@ from pathlib import Path
 import numpy as np
 
 from nsbc_rt.errors import NsbcError
-
-MAGIC = 0x4E5342434354524C  # "NSBCCTRL"
-VERSION = 3
-#: bytes reserved for the status record (room for 64 int64 fields)
-RECORD_BYTES = 512
-TEXT_BYTES = 4096
-
-#: the status record's fields, in memory order (all int64)
-CONTROL_FIELDS = (
-    "magic", "version",
-    "cmd_seq",          # sequence number of the newest command (daemon) [-]
-    "cmd_code",         # its Command code [-]
-    "ack_seq",          # the newest command the loop has answered [-]
-    "ack_ok",           # 1 if it was accepted [-]
-    "state",            # the loop's State code [-]
-    "run_id",           # the run being played (or last played) [-]
-    "sample",           # reference samples played in this run [-]
-    "total",            # reference samples loaded [-]
-    "overruns",         # overrun cycles in this run [-]
-    "missed",           # missed deadlines in this run [-]
-    "fault_flags",      # FAULT_* bits latched in this run [-]
-    "heartbeat",        # cycles since the loop started (advances every sample) [-]
-    "loop_pid",         # the hard loop's process id [-]
-    "trip_sample",      # ring sample count of the first trip [-]
-    "resyncs",          # re-anchorings of the pacing after a command [-]
-    "max_consecutive_overruns",  # the longest run of overruns seen [-]
-    # the priority channel: stop and abort bypass the command mailbox (see request_halt)
-    "stop_seq",         # bumped by whoever asks for a stop (daemon, estop) [-]
-    "abort_seq",        # bumped by whoever asks for an abort [-]
-    "stop_served",      # the newest stop_seq the loop has acted on [-]
-    "abort_served",     # the newest abort_seq the loop has acted on [-]
-    "daemon_pid",       # the daemon that owns this block [-]
-    "log_fault",        # the logger's write error (an errno, > 0), 0 while the log is well [-]
-    "stall_ns",         # the longest wake-up lateness seen in this run [ns]
+from nsbc_rt.rt.control_layout import (  # noqa: F401 - MAGIC, VERSION re-exported
+    CONTROL_FIELDS,
+    MAGIC,
+    OFFSETS,
+    RECORD_BYTES,
+    TEXT_BYTES,
+    VERSION,
 )
+
 #: the status record as a numpy structured dtype (int64 fields, padded to RECORD_BYTES)
 CONTROL_DTYPE = np.dtype({"names": list(CONTROL_FIELDS),
                           "formats": [np.int64] * len(CONTROL_FIELDS),
-                          "offsets": [8 * i for i in range(len(CONTROL_FIELDS))],
+                          "offsets": [OFFSETS[name] for name in CONTROL_FIELDS],
                           "itemsize": RECORD_BYTES}, align=True)
 
 _ARG = RECORD_BYTES

@@ -171,8 +171,8 @@ class Executor(BringToRest):
         self.supervisor = Supervisor(safety, self.fs, kernel=kernel)
         self.ramp = RampDown(safety, self.fs)
         #: a wake-up later than this is a stall [ns] (``[safety] max_late_periods``)
-        self.max_late_ns = int(getattr(safety, "max_late_periods", 5)) * self.period_ns
-        self.on_log_fault = str(getattr(safety, "on_log_fault", "stop"))
+        self.max_late_ns = int(safety.max_late_periods) * self.period_ns
+        self.on_log_fault = str(safety.on_log_fault)
         self.state = State.IDLE
         self.row = np.zeros(N_FIELDS)
         self.seen_seq = int(self._status["cmd_seq"])

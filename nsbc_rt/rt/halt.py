@@ -7,15 +7,12 @@ should not wait for that, so :class:`HaltChannel` maps the same file and reads
 and writes its int64 fields with :mod:`struct` at ``8 * index``: the layout
 :data:`~nsbc_rt.rt.control_block.CONTROL_DTYPE` declares.
 
-There is one layout: the field names, the magic and the version are read from
-the literal assignments in ``control_block.py`` itself (parsed with :mod:`ast`,
-not executed), and ``tests/test_cli_fast.py`` checks the offsets against
-``CONTROL_DTYPE``.  Not real-time.
+The layout is :mod:`nsbc_rt.rt.control_layout`'s, the same module the
+control block takes its fields from.  Not real-time.
 """
 
 from __future__ import annotations
 
-import ast
 import mmap
 import os
 import struct
@@ -23,39 +20,16 @@ import time
 from pathlib import Path
 
 from nsbc_rt.errors import NsbcError
+from nsbc_rt.rt.control_layout import (  # noqa: F401 - control_block_path re-exported
+    CONTROL_FIELDS,
+    MAGIC,
+    OFFSETS,
+    RECORD_BYTES,
+    VERSION,
+    control_block_path,
+)
 
-_SOURCE = Path(__file__).with_name("control_block.py")
 _INT64 = struct.Struct("<q")
-
-
-def _layout(source: Path = _SOURCE) -> dict[str, object]:
-    """``CONTROL_FIELDS``, ``MAGIC``, ``VERSION`` and ``RECORD_BYTES`` of ``control_block.py``."""
-    wanted = {"CONTROL_FIELDS", "MAGIC", "VERSION", "RECORD_BYTES"}
-    found: dict[str, object] = {}
-    for node in ast.parse(source.read_text()).body:
-        if isinstance(node, ast.Assign) and len(node.targets) == 1:
-            target = node.targets[0]
-            if isinstance(target, ast.Name) and target.id in wanted:
-                found[target.id] = ast.literal_eval(node.value)
-    missing = wanted - found.keys()
-    if missing:
-        raise ImportError(f"{source}: no literal {', '.join(sorted(missing))}")
-    return found
-
-
-_LAYOUT = _layout()
-#: the control record's fields, in memory order (each an int64 at 8 * index)
-CONTROL_FIELDS: tuple[str, ...] = tuple(_LAYOUT["CONTROL_FIELDS"])
-#: byte offset of each field in the control block
-OFFSETS: dict[str, int] = {name: 8 * i for i, name in enumerate(CONTROL_FIELDS)}
-MAGIC = int(_LAYOUT["MAGIC"])
-VERSION = int(_LAYOUT["VERSION"])
-RECORD_BYTES = int(_LAYOUT["RECORD_BYTES"])
-
-
-def control_block_path(shm_dir: str | Path, rig: str) -> Path:
-    """The control block of rig ``rig``: ``<shm_dir>/nsbc-<rig>-control`` (the daemon's name)."""
-    return Path(shm_dir) / f"nsbc-{rig}-control"
 
 
 class NoControlBlockError(NsbcError, FileNotFoundError):

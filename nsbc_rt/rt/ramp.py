@@ -234,10 +234,10 @@ class RampDown:
     Parameters
     ----------
     limits
-        Anything with ``ramp_velocity_mps`` [m/s] and ``ramp_accel_mps2``
-        [m/s^2] (a :class:`~nsbc_rt.config.safety.SupervisorLimits`), and
-        optionally the abort bounds ``abort_velocity_mps``, ``abort_accel_mps2``
-        (default: the stop bounds); :meth:`select` chooses between them.
+        A :class:`~nsbc_rt.config.safety.SupervisorLimits`: the stop bounds
+        ``ramp_velocity_mps`` [m/s] and ``ramp_accel_mps2`` [m/s^2], and the
+        abort bounds ``abort_velocity_mps``, ``abort_accel_mps2``; :meth:`select`
+        chooses between them.
     sample_rate_hz
         Loop rate fs [Hz].
     kernel
@@ -254,10 +254,7 @@ class RampDown:
             raise ValueError(f"kernel must be 'numba' or 'python', not {kernel!r}")
         self.sample_rate_hz = float(sample_rate_hz)
         self._bounds = {False: (float(limits.ramp_velocity_mps), float(limits.ramp_accel_mps2)),
-                        True: (float(getattr(limits, "abort_velocity_mps",
-                                             limits.ramp_velocity_mps)),
-                               float(getattr(limits, "abort_accel_mps2",
-                                             limits.ramp_accel_mps2)))}
+                        True: (float(limits.abort_velocity_mps), float(limits.abort_accel_mps2))}
         self._params = {abort: ramp_params(v, a, self.sample_rate_hz)
                         for abort, (v, a) in self._bounds.items()}
         self.velocity_mps, self.accel_mps2 = self._bounds[False]

@@ -40,6 +40,7 @@ from nsbc_rt.control.design import design_from_config
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.records.capability import check_capability, drive_limits, table_limits
 from nsbc_rt.rt import control_block as cb
+from nsbc_rt.rt.control_layout import control_block_path
 from nsbc_rt.rt.controller import pack_design
 from nsbc_rt.rt.plan import save_plan
 from nsbc_rt.rt.ring import EventRing, SampleRing
@@ -79,7 +80,7 @@ class Paths:
     def for_rig(cls, shm_dir: str | Path, rig: str) -> Paths:
         base = Path(shm_dir)
         return cls(base / f"nsbc-{rig}-samples", base / f"nsbc-{rig}-events",
-                   base / f"nsbc-{rig}-control")
+                   control_block_path(base, rig))
 
     @property
     def current_run(self) -> Path:
@@ -285,36 +286,37 @@ class Daemon:
         self.lock_file.release()
 
     # ------------------------------------------------------------------ commands
-    def _halt(self, name: str, query) -> None:
-        """``stop`` / ``abort``: the priority channel first, then the reply.
+    def halt(self, name: str) -> dict:
+        """``stop`` / ``abort``: through the control block's priority channel.
 
         Never refused, whatever the payload (a stop must always act), never
-        behind the command lock: the request goes into the control block
-        before anything else, then the reply waits (up to 1 s) for the loop
-        to have served it.
+        behind the command lock: the request goes into the control block first,
+        then this waits (up to 1 s) for the loop to have served it.
+
+        Raises
+        ------
+        NsbcError
+            If the hard loop did not serve the request within 1 s.
         """
         abort = name == "abort"
         seq = self.control.request_halt(abort=abort)
         deadline = time.monotonic() + 1.0
-        while not self.control.halt_served(seq, abort) and time.monotonic() < deadline:
+        while not self.control.halt_served(seq, abort):
+            if time.monotonic() > deadline:
+                raise NsbcError(f"{name} requested but the hard loop did not serve it "
+                                "within 1 s")
             time.sleep(0.0005)
-        state = State(self.control.get("state")).name
-        if self.control.halt_served(seq, abort):
-            reply = {"ok": True, "message": f"{name} served: the table is {state}"}
-        else:
-            reply = {"ok": False, "error": f"{name} requested but the hard loop did not serve "
-                                           "it within 1 s"}
-        reply["state"] = state
-        query.reply(query.key_expr, json.dumps(reply).encode())
+        return {"message": f"{name} served: the table is "
+                           f"{State(self.control.get('state')).name}"}
 
     def _on_query(self, name: str, query) -> None:
-        if name in ("stop", "abort"):
-            self._halt(name, query)
-            return
-        payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            with self.lock:
-                reply = self.handle(name, payload)
+            if name in ALWAYS_ACT:  # the priority channel: before the payload and the lock
+                reply = self.halt(name)
+            else:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                with self.lock:
+                    reply = self.handle(name, payload)
             reply = {"ok": True, **reply}
         except NsbcError as exc:
             reply = {"ok": False, "error": str(exc)}
@@ -340,15 +342,15 @@ class Daemon:
         """
         if name not in COMMANDS:
             raise PayloadError(f"unknown command (commands: {', '.join(COMMANDS)})")
-        if name not in ALWAYS_ACT:
-            check_payload(name, payload, self.config.daemon.max_load_bytes)
+        if name in ALWAYS_ACT:
+            return self.halt(name)
+        check_payload(name, payload, self.config.daemon.max_load_bytes)
         if name == "status":
             return self.status()
         command = {"load": Command.LOAD, "arm": Command.ARM, "disarm": Command.DISARM,
-                   "unload": Command.UNLOAD, "start": Command.START, "stop": Command.STOP,
-                   "abort": Command.ABORT, "clear": Command.CLEAR}[name]
-        if name not in ALWAYS_ACT:  # IllegalTransitionError, before any check or write
-            next_state(State(self.control.get("state")), command)
+                   "unload": Command.UNLOAD, "start": Command.START,
+                   "clear": Command.CLEAR}[name]
+        next_state(State(self.control.get("state")), command)  # before any check or write
         if name == "load":
             return self._load(payload)
         if name == "start":
