@@ -25,8 +25,25 @@ every round and halt trial, the load averages at the start and the end, and whet
 bytecode file and each start compiles them).  ``tests/test_cli_fast.py`` uses
 :func:`halt_latencies` for its assertion on the abort median.
 
+With ``--discovery`` it measures instead how fast ``nsbc-rt status`` is when the
+command finds its config itself, from a folder with no ``configs/`` and no
+``nsbc-rt.toml`` (:func:`discovery_rounds`): through ``$NSBC_RT_CONFIG`` and, with
+``--etc`` (root), through ``/etc/nsbc-rt/nsbc-rt.toml``, which it writes for the
+measurement and puts back exactly as it was (:func:`system_config`: a file that was
+there is moved aside and renamed back, inode, mode and times untouched; a file or
+folder that was not there is removed).  Each round times, in turn, ``python -c
+"import zenoh"`` with the same interpreter (the yardstick: the interpreter's start
+and the Zenoh extension, nothing of nsbc-rt), each ``status``, and ``stop`` and
+``abort`` (the daemon is IDLE: they change nothing).  It does so twice:
+with the environment's own bytecode setting (``PYTHONDONTWRITEBYTECODE=1`` compiles
+every module of an editable install at every start) and with cached bytecode, as an
+installed wheel has it (``PYTHONPYCACHEPREFIX`` in a temporary folder, one call first
+to fill it).  Prints the medians [s] and the ratio of each command's median to the
+yardstick's.
+
 Run:  python benchmarks/cli_latency.py [--tree DIR] [--trials 10] [--commands abort,estop]
                                        [--baseline-cli 'env PYTHONPATH=OLD nsbc-rt']
+      python benchmarks/cli_latency.py --discovery [--etc] [--trials 10]
 """
 
 from __future__ import annotations
@@ -108,13 +125,14 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def timed_run(command: Sequence[str]) -> tuple[subprocess.CompletedProcess, float]:
+def timed_run(command: Sequence[str], **kwargs) -> tuple[subprocess.CompletedProcess, float]:
     """Run ``command`` to its end; return it and the CPU time [s] it used.
 
     Its wall time depends on what else the machine runs; its CPU time much less.
+    ``kwargs`` go to :func:`subprocess.run` (``cwd``, ``env``).
     """
     cpu = _children_cpu_s()
-    done = subprocess.run(command, capture_output=True, text=True, timeout=60)
+    done = subprocess.run(command, capture_output=True, text=True, timeout=60, **kwargs)
     return done, _children_cpu_s() - cpu
 
 
@@ -265,6 +283,123 @@ def measure_round(cli: Sequence[str], config: Path, commands: Sequence[str],
     return figures, trials
 
 
+#: the system-wide config the CLI finds (nsbc_rt.config.locate.SYSTEM_CONFIG)
+SYSTEM_CONFIG = Path("/etc/nsbc-rt/nsbc-rt.toml")
+
+
+@contextlib.contextmanager
+def system_config(text: str) -> Iterator[Path]:
+    """:data:`SYSTEM_CONFIG` holding ``text`` for the block; afterwards exactly as before.
+
+    A file that was there is renamed aside (same folder) and renamed back, so its
+    inode, mode, owner and times are untouched; a file or folder this made is
+    removed.
+    """
+    folder = SYSTEM_CONFIG.parent
+    made_folder = not folder.exists()
+    aside = folder / f".{SYSTEM_CONFIG.name}.bench-{os.getpid()}"
+    if made_folder:
+        folder.mkdir(mode=0o755, parents=True)
+    had_file = SYSTEM_CONFIG.exists() or SYSTEM_CONFIG.is_symlink()
+    if had_file:
+        os.rename(SYSTEM_CONFIG, aside)
+    try:
+        SYSTEM_CONFIG.write_text(text)
+        yield SYSTEM_CONFIG
+    finally:
+        SYSTEM_CONFIG.unlink(missing_ok=True)
+        if had_file:
+            os.rename(aside, SYSTEM_CONFIG)
+        if made_folder:
+            folder.rmdir()
+
+
+def _floor_script(config: Path, stdlib: bool) -> str:
+    """A ``python -c`` script that asks the daemon of ``config`` for its status, as
+    nsbc-rt does (a client session, one query, close) and nothing else: the least
+    any Python client takes.  ``stdlib``: it also imports argparse, tomllib and
+    dataclasses, the standard modules a command line with a TOML config and frozen
+    dataclasses uses."""
+    import tomllib
+
+    daemon = tomllib.loads(config.read_text()).get("daemon", {})
+    endpoint = f"tcp/127.0.0.1:{daemon.get('port', 7447)}"
+    return "\n".join([
+        "import json, zenoh" + (", argparse, tomllib, dataclasses" if stdlib else ""),
+        "c = zenoh.Config.from_json5(json.dumps({'mode': 'client', 'connect': {'endpoints': "
+        f"[{endpoint!r}]}}, 'scouting': {{'multicast': {{'enabled': False}}}}}}))",
+        "s = zenoh.open(c)",
+        f"r = [x for x in s.get('nsbc/{daemon.get('rig', 'rig1')}/cmd/status', timeout=10) "
+        "if x.ok is not None]",
+        "assert r and json.loads(r[0].ok.payload.to_bytes())['ok']",
+        "s.close()"])
+
+
+def discovery_rounds(tree: Path, config: Path, trials: int, etc: bool,
+                     folder: Path) -> dict:
+    """``nsbc-rt status`` finding its config, against ``python -c "import zenoh"``.
+
+    From ``folder/empty`` (no ``configs/``, no ``nsbc-rt.toml``; ``XDG_CONFIG_HOME``
+    an empty folder too), each round runs, in both bytecode modes: the yardstick;
+    two floors (:func:`_floor_script`: the same query from a bare script, and with
+    the standard modules a CLI like nsbc-rt's imports); ``nsbc-rt --version``;
+    ``status``, ``stop`` and ``abort`` (on the IDLE daemon: they change nothing) with
+    the config named by ``$NSBC_RT_CONFIG`` and, with ``etc``, ``status`` with the
+    config found at :data:`SYSTEM_CONFIG` (written from ``config``).
+
+    Returns
+    -------
+    dict
+        ``{mode: {"median_s": {figure: s}, "median_cpu_s": {...}, "ratio_to_import_zenoh":
+        {figure: -}, "rounds": [...]}}`` for modes ``environment`` and ``cached_bytecode``;
+        the last ``status`` output of each figure in ``"output"``.
+    """
+    python = str(tree / ".venv" / "bin" / "python")
+    script = str(tree / ".venv" / "bin" / "nsbc-rt")
+    empty = folder / "empty"
+    (empty / "xdg").mkdir(parents=True)
+    base = {k: v for k, v in os.environ.items() if k != "NSBC_RT_CONFIG"}
+    base["XDG_CONFIG_HOME"] = str(empty / "xdg")
+    modes = {"environment": dict(base),
+             "cached_bytecode": {**{k: v for k, v in base.items()
+                                    if k != "PYTHONDONTWRITEBYTECODE"},
+                                 "PYTHONPYCACHEPREFIX": str(folder / "pycache")}}
+    figures = {"import_zenoh": ([python, "-c", "import zenoh"], {}),
+               "floor_query": ([python, "-c", _floor_script(config, False)], {}),
+               "floor_query_stdlib": ([python, "-c", _floor_script(config, True)], {}),
+               "version": ([script, "--version"], {}),
+               "status_env": ([script, "status"], {"NSBC_RT_CONFIG": str(config)}),
+               # the halt commands, on an IDLE daemon (where they change nothing)
+               "stop_env": ([script, "stop"], {"NSBC_RT_CONFIG": str(config)}),
+               "abort_env": ([script, "abort"], {"NSBC_RT_CONFIG": str(config)})}
+    if etc:
+        figures["status_etc"] = ([script, "status"], {})
+    out: dict = {"output": {}}
+    context = system_config(config.read_text()) if etc else contextlib.nullcontext()
+    with context:
+        for mode, env in modes.items():
+            for command, extra in figures.values():  # fills the bytecode cache
+                timed_run(command, cwd=empty, env={**env, **extra})
+            rounds = []
+            for _ in range(trials):
+                row = {}
+                for name, (command, extra) in figures.items():
+                    start = time.perf_counter()
+                    done, cpu = timed_run(command, cwd=empty, env={**env, **extra})
+                    row[name], row[f"{name}_cpu"] = time.perf_counter() - start, cpu
+                    if done.returncode != 0:
+                        raise RuntimeError(f"{name} ({mode}) failed: {done.stderr.strip()}")
+                    out["output"][name] = done.stdout.strip()
+                rounds.append(row)
+            walls = {n: statistics.median(r[n] for r in rounds) for n in figures}
+            cpus = {n: statistics.median(r[f"{n}_cpu"] for r in rounds) for n in figures}
+            out[mode] = {"median_s": walls, "median_cpu_s": cpus,
+                         "ratio_to_import_zenoh": {n: walls[n] / walls["import_zenoh"]
+                                                   for n in figures if n != "import_zenoh"},
+                         "rounds": rounds}
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tree", type=Path, default=REPO,
@@ -276,6 +411,13 @@ def main() -> int:
                         help="a second nsbc-rt command line (e.g. 'env PYTHONPATH=../old/ "
                              ".venv/bin/nsbc-rt') measured in the same rounds against the same "
                              "daemon, alternating which goes first")
+    parser.add_argument("--discovery", action="store_true",
+                        help="measure `nsbc-rt status` finding its config ($NSBC_RT_CONFIG) "
+                             "from a folder without configs/, against `python -c 'import "
+                             "zenoh'`, instead of the halt commands")
+    parser.add_argument("--etc", action="store_true",
+                        help=f"with --discovery: also through {SYSTEM_CONFIG}, written for "
+                             "the measurement and put back exactly as it was (root)")
     args = parser.parse_args()
     tree = args.tree.resolve()
     script = tree / ".venv" / "bin" / "nsbc-rt"
@@ -288,6 +430,15 @@ def main() -> int:
     out: dict = {"tree": str(tree), "trials": args.trials, "clis": clis,
                  "loadavg": os.getloadavg(),
                  "PYTHONDONTWRITEBYTECODE": os.environ.get("PYTHONDONTWRITEBYTECODE", "")}
+    if args.discovery:
+        with tempfile.TemporaryDirectory(prefix="nsbc-latency-") as tmp:
+            config = write_config(tree, Path(tmp))
+            with running_daemon(clis["candidate"], config):
+                out["discovery"] = discovery_rounds(tree, config, args.trials, args.etc,
+                                                    Path(tmp))
+        out["loadavg_end"] = os.getloadavg()
+        print(json.dumps(out))
+        return 0
     rounds: dict[str, list[dict[str, float]]] = {label: [] for label in clis}
     raw: dict[str, list[dict]] = {label: [] for label in clis}
     with tempfile.TemporaryDirectory(prefix="nsbc-latency-") as tmp:

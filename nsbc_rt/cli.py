@@ -1,8 +1,17 @@
-"""The ``nsbc-rt`` command line.
+"""The ``nsbc-rt`` command line (also ``python -m nsbc_rt``).
 
 Every :class:`~nsbc_rt.errors.NsbcError` becomes one line on stderr and the
 error's exit code (2 for user mistakes: bad config, bad record, bad model);
-a user mistake never prints a traceback.
+a user mistake never prints a traceback.  A bad command line is one line too
+(:class:`~nsbc_rt.commands.parsing.Parser`), exit 2.
+
+Every ``--config`` option (but ``plant``'s, the simulated table's own) defaults
+to None and is resolved after parsing (:mod:`nsbc_rt.commands.parsing`, with
+:func:`nsbc_rt.config.locate.locate_config`):
+``--config``, ``$NSBC_RT_CONFIG``, ``./nsbc-rt.toml``, the user's and then the
+system's ``nsbc-rt.toml``, and a checkout's ``configs/paper-sim.toml`` last.
+A folder option that names an existing file (``--plots``, ``identify --out``) is
+refused before anything is computed.
 """
 
 from __future__ import annotations
@@ -16,10 +25,20 @@ from pathlib import Path
 
 from nsbc_rt import __version__
 from nsbc_rt.commands import client as client_commands
+from nsbc_rt.commands.parsing import (
+    Parser,
+    check_output_folder,
+    config_help,
+    resolve_config,
+    standard_config_options,
+)
 from nsbc_rt.errors import ConfigError, NsbcError
 
-DEFAULT_CONFIG = "configs/paper-sim.toml"
-
+#: the ``--config`` default of every command: None, resolved after parsing
+#: (:func:`~nsbc_rt.commands.parsing.resolve_config`)
+DEFAULT_CONFIG = None
+#: commands parsed by :func:`build_client_parser` (no numerical library is imported)
+FAST_COMMANDS = (*client_commands.NAMES, "config")
 
 # --------------------------------------------------------------------------- helpers
 def _scales(text: str) -> list[float]:
@@ -272,7 +291,8 @@ def _client(args: argparse.Namespace, config=None):
     from nsbc_rt.service.client import DaemonClient
 
     config = load_config(args.config) if config is None else config
-    return config, DaemonClient(config.daemon, wait_s=getattr(args, "wait", 0.0))
+    return config, DaemonClient(config.daemon, wait_s=getattr(args, "wait", 0.0),
+                                config_file=args.config)
 
 
 def cmd_daemon(args: argparse.Namespace) -> int:
@@ -316,7 +336,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from nsbc_rt.config import load_config
-    from nsbc_rt.service.report import find_run_logs, report_run, wait_for_log
+    from nsbc_rt.service.report import find_run_logs, format_report, report_run, wait_for_log
 
     config = load_config(args.config)
     payload = _load_payload(args, config)  # refused here, before the daemon is contacted
@@ -340,21 +360,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress.close()
     logs = wait_for_log(status["run_dir"], loaded["run_id"], timeout_s=60.0)
     summary = report_run(logs)
-    result = {"S_t": summary["S_t"], "S_f": summary["S_f"], "samples": summary["samples"],
-              "log": [str(p) for p in find_run_logs(status["run_dir"], loaded["run_id"])],
-              "state": status["state"], "faults": status["faults"],
-              "run_id": loaded["run_id"], "dropped": summary["dropped"],
-              "controller": loaded["controller"], "model": loaded["model"],
-              "scale": loaded["scale"], "overruns": status["overruns"],
-              "completed": summary["reference_completed"]}
+    log_paths = [str(p) for p in find_run_logs(status["run_dir"], loaded["run_id"])]
+    keys = ("S_t", "S_f", "samples", "dropped", "outcome", "outcome_text", "fault_names",
+            "fault_sample", "fault_time_s", "played_samples", "reference_samples", "progress",
+            "metric_samples", "metrics_scope")
+    result = {key: summary.get(key) for key in keys}
+    result.update(log=log_paths, state=status["state"], faults=status["faults"],
+                  run_id=loaded["run_id"], controller=loaded["controller"],
+                  model=loaded["model"], scale=loaded["scale"], overruns=status["overruns"],
+                  completed=summary["reference_completed"])
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"run {result['run_id']}: S_t = {result['S_t']:.2f} %, S_f = {result['S_f']:.2f} "
-              f"%, {result['samples']} samples, state {result['state']}, log "
-              f"{', '.join(result['log'])}"
-              + ("" if result["completed"] else " (stopped before the end of the record)"))
-    return 0 if status["state"] == "IDLE" and result["completed"] else 1
+        print(format_report(summary))
+        print(f"state {status['state']}; log {', '.join(log_paths)}")
+    return 0 if summary.get("outcome") == "COMPLETED" and status["state"] == "IDLE" else 1
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
@@ -369,35 +389,46 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Metrics (and plots) of a run from its MCAP log alone."""
-    from nsbc_rt.service.report import report_run
+    from nsbc_rt.service.report import format_report, report_run
 
     summary = report_run([Path(p) for p in args.log], plots_dir=args.plots)
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(f"run {summary['run_id']}: S_t = {summary['S_t']:.2f} %, S_f = "
-              f"{summary['S_f']:.2f} %, {summary['samples']} samples, {summary['dropped']} "
-              "dropped")
+    print(json.dumps(summary) if args.json else format_report(summary))
     return 0
 
 
 # --------------------------------------------------------------------------- parser
 def _top_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     """``nsbc-rt`` with its own options and no subcommands yet: ``(parser, subparsers)``."""
-    parser = argparse.ArgumentParser(
-        prog="nsbc-rt", description="Nonlinear Signal-Based Control for shake tables")
+    from nsbc_rt.config.locate import SEARCH_ORDER
+
+    parser = Parser(
+        prog="nsbc-rt", description="Nonlinear Signal-Based Control for shake tables.",
+        epilog=f"Every command reads its config from {SEARCH_ORDER}: `nsbc-rt config show` "
+        "says which file that is. `python -m nsbc_rt` is nsbc-rt too; `nsbc-rt completion "
+        "bash|zsh` prints a shell completion script. The commands: docs/COMMANDS.md.")
     parser.add_argument("--version", action="version", version=f"nsbc-rt {__version__}")
-    return parser, parser.add_subparsers(dest="command", required=True)
+    return parser, parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
 
-def build_client_parser() -> argparse.ArgumentParser:
-    """The parser of the client commands alone (:data:`nsbc_rt.commands.client.NAMES`).
+def _client_config_help() -> str:
+    return config_help(" (only its [daemon] table is read)")
+
+
+def build_client_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of the client commands alone (:data:`FAST_COMMANDS`).
 
     The same subcommands as in :func:`build_parser`, without the others, whose
-    options import the numerical stack (the record formats).
+    options import the numerical stack (the record formats).  With ``only``,
+    that subcommand alone is registered (what :func:`main` parses a client
+    command line with).
     """
     parser, sub = _top_parser()
-    client_commands.add_parsers(sub, DEFAULT_CONFIG)
+    client_commands.add_parsers(sub, DEFAULT_CONFIG, _client_config_help(), only=only)
+    if only in (None, "config"):
+        from nsbc_rt.commands.config import add_parser as add_config
+
+        add_config(sub)
+    standard_config_options(parser)
     return parser
 
 
@@ -445,7 +476,10 @@ def build_parser() -> argparse.ArgumentParser:
     stab.set_defaults(func=cmd_stability)
 
     dmn = sub.add_parser("daemon", help="run the service (hard loop, telemetry, logger)",
-                         description="Run the real-time service until SIGTERM.")
+                         description="Run the real-time service (the hard loop, the "
+                         "logger, the telemetry and the commands over Zenoh) until SIGTERM "
+                         "or Ctrl-C; a run in progress is ramped down and its log finished "
+                         "first.")
     dmn.add_argument("--config", default=DEFAULT_CONFIG, help="TOML config file")
     dmn.set_defaults(func=cmd_daemon)
 
@@ -456,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
                            description="Run the simulated plant behind its CAN gateway, "
                            "paced by its own clock (see docs/CAN.md).")
     plant_arguments(plant)
-    plant.set_defaults(func=cmd_plant)
+    plant.set_defaults(func=cmd_plant, own_config=True)  # its --config: configs/hil-can.toml
     canbus = sub.add_parser("canbus", help="the cross-process CAN bus (nsbc_ipc broker)",
                             description="Serve a CAN bus on a Unix socket for nodes on "
                             "python-can interface nsbc_ipc (see docs/CAN.md).")
@@ -477,10 +511,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     load = client_commands.add_request_parser(
         sub, "load", "parse, prepare and check a record; send it to the daemon",
-        DEFAULT_CONFIG, config_help="TOML config file")
+        DEFAULT_CONFIG, config_help=config_help(), description="Read, prepare and check a "
+        "record as run does (the whole config is read), then send it to the daemon: IDLE "
+        "or LOADED -> LOADED.")
     record_options(load)
     load.set_defaults(func=cmd_load)
-    client_commands.add_parsers(sub, DEFAULT_CONFIG)
+    client_commands.add_parsers(sub, DEFAULT_CONFIG, _client_config_help())
 
     run = sub.add_parser("run", help="load, arm, start and wait for a record",
                          description="Play a record through the daemon and report it.")
@@ -516,27 +552,69 @@ def build_parser() -> argparse.ArgumentParser:
     add_identify(sub, DEFAULT_CONFIG)
     from nsbc_rt.commands.log import add_parser as add_log
     add_log(sub)
+    from nsbc_rt.commands.foxglove import add_parser as add_foxglove
+    add_foxglove(sub, DEFAULT_CONFIG)
+
+    from nsbc_rt.commands.completion import add_parser as add_completion
+    from nsbc_rt.commands.config import add_parser as add_config
+
+    add_config(sub)
+    add_completion(sub).set_defaults(func=cmd_completion)
+    standard_config_options(parser)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``nsbc-rt`` console script.
+def cmd_completion(args: argparse.Namespace) -> int:
+    """``nsbc-rt completion bash|zsh``: the completion script of :func:`build_parser`."""
+    from nsbc_rt.commands.completion import script
 
-    A command line that starts with a client command (or ``--version``) is parsed
-    by :func:`build_client_parser`, which imports no numpy: ``nsbc-rt abort``
-    reaches the daemon a fraction of a second after it is typed.
+    sys.stdout.write(script(build_parser(), args.shell))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``nsbc-rt`` console script and of ``python -m nsbc_rt``.
+
+    ``--version`` alone is answered before any parser is built.  A command line
+    that starts with a client command (:data:`FAST_COMMANDS`) is parsed by
+    :func:`build_client_parser` with that command alone, which imports no numpy:
+    ``nsbc-rt abort`` reaches the daemon a fraction of a second after it is typed.
+    Then the config is found (:func:`~nsbc_rt.commands.parsing.resolve_config`) and a folder option
+    checked (:func:`~nsbc_rt.commands.parsing.check_output_folder`), before the command runs.
+
+    Called as the program (``argv`` None), a client command ends the process through
+    :func:`nsbc_rt.commands.client.leave` once it is done, without the interpreter's
+    teardown (about 5 ms with zenoh loaded); called with ``argv`` (tests, scripts), it
+    returns the exit code.
     """
+    program = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
-    fast = bool(argv) and (argv[0] in client_commands.NAMES or argv[0] == "--version")
-    parser = build_client_parser() if fast else build_parser()
+    if argv == ["--version"]:
+        print(f"nsbc-rt {__version__}")
+        return 0
+    first = argv[0] if argv else None
+    fast = first in FAST_COMMANDS
+    parser = build_client_parser(only=first) if fast else build_parser()
     args = parser.parse_args(argv)
+    code = _run(args)
+    if program and fast:
+        client_commands.leave(code)
+    return code
+
+
+def _run(args: argparse.Namespace) -> int:
+    """Find the config, check a folder option, run the command: its exit code."""
+    # the command's words, for the messages: "record inspect", "log recover", "status"
+    name = " ".join(filter(None, (args.command, getattr(args, f"{args.command}_command", None))))
     try:
+        resolve_config(args)
+        check_output_folder(args)
         return int(args.func(args) or 0)
     except NsbcError as exc:
-        print(f"nsbc-rt {args.command}: error: {exc}", file=sys.stderr)
+        print(f"nsbc-rt {name}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        print(f"nsbc-rt {args.command}: interrupted", file=sys.stderr)
+        print(f"nsbc-rt {name}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return 0

@@ -4,7 +4,8 @@
 * :func:`fourier_similarity` S_f = 100 / (1 + sum (A_r - A_y)^2 / sum A_r^2) [%],
   with A = |rfft| of the whole signal (no window, no detrending), summed over
   the bins with band[0] <= f <= band[1];
-* :func:`fourier_amplitude` dt * |rfft| for plots.
+* :func:`fourier_amplitude` dt * |rfft| for plots;
+* :func:`format_similarity` either metric as text.
 
 Both metrics are 100 % for identical signals and tend to 0 as the error grows;
 y = 0 gives exactly 50 %.  They run after a test, on whole arrays, never in the
@@ -113,6 +114,18 @@ def running_prefix(reference: np.ndarray, measured: np.ndarray,
         first = int(np.argmin(finite))
         reference, measured = reference[:first], measured[:first]
     return reference, measured
+
+
+def format_similarity(value: float | None) -> str:
+    """S_t or S_f [%] as text with the digits it needs: ``96.38 %``, ``0.0043 %``.
+
+    Two decimals from 0.1 % up, two significant digits below (a diverging run's
+    similarity is never a bare ``0.00 %``); ``undefined`` for None or a
+    non-finite value.
+    """
+    if value is None or not np.isfinite(value):
+        return "undefined"
+    return f"{value:.2f} %" if value >= 0.1 else f"{value:.2g} %"
 
 
 def fourier_amplitude(signal: np.ndarray, sample_rate_hz: float) -> tuple[np.ndarray, np.ndarray]:

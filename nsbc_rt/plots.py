@@ -27,7 +27,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from nsbc_rt.metrics import fourier_amplitude  # noqa: E402
+from nsbc_rt.metrics import format_similarity, fourier_amplitude  # noqa: E402
 
 if TYPE_CHECKING:  # pragma: no cover
     from nsbc_rt.control.stability import StabilityResult
@@ -73,7 +73,8 @@ def _panel_time(ax, result: RunResult) -> None:
     ax.grid(True, alpha=0.3)
 
 
-def _panel_fourier(ax, result: RunResult, band_hz: tuple[float, float]) -> None:
+def _panel_fourier(ax, result: RunResult, band_hz: tuple[float, float],
+                   title: str | None = None) -> None:
     f_r, a_r = fourier_amplitude(result.reference_accel, result.sample_rate_hz)
     f_y, a_y = fourier_amplitude(result.table_accel, result.sample_rate_hz)
     # log-log: drop the 0 Hz bin
@@ -89,7 +90,8 @@ def _panel_fourier(ax, result: RunResult, band_hz: tuple[float, float]) -> None:
         ax.set_ylim(max(positive.max() * 1e-4, positive.min()), positive.max() * 2)
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel("Fourier amplitude [m/s]")
-    ax.set_title(f"(b) $S_t$ = {result.S_t:.2f} %, $S_f$ = {result.S_f:.2f} %", loc="left")
+    ax.set_title(title or f"(b) $S_t$ = {result.S_t:.2f} %, $S_f$ = {result.S_f:.2f} %",
+                 loc="left")
     ax.legend(loc="lower left", fontsize="small")
     ax.grid(True, which="both", alpha=0.2)
 
@@ -171,8 +173,41 @@ def _margin_label(result: StabilityResult) -> str:
     return f"{result.model}: GM {gm}, PM {pm}, N = {result.encirclements}"
 
 
+#: line styles of the models' Nyquist and |G_e/r| curves, in order (each model its own)
+MODEL_STYLES = ("-", "--", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (8, 2)))
+#: a curve this close to an earlier one (max |difference| / max |earlier|) lies on it
+SAME_CURVE_RTOL = 0.01
+
+
+def _model_style(i: int, n: int) -> dict:
+    """Colour, dash and width of model ``i`` of ``n``: the first widest and lowest, so a
+    later model on the same curve leaves it visible on both sides."""
+    return {"color": f"C{i}", "ls": MODEL_STYLES[i % len(MODEL_STYLES)],
+            "lw": 1.0 + 1.4 * (n - 1 - i) / max(1, n - 1), "zorder": 2 + i}
+
+
+def _same_curve(results: Sequence[StabilityResult], i: int) -> str | None:
+    """Name of the first earlier model whose OL curve lies on model ``i``'s, if any."""
+    ol = np.asarray(results[i].open_loop)
+    for earlier in results[:i]:
+        other = np.asarray(earlier.open_loop)
+        if other.shape != ol.shape:
+            continue
+        scale = float(np.max(np.abs(other), initial=0.0))
+        if scale > 0 and float(np.max(np.abs(ol - other))) <= SAME_CURVE_RTOL * scale:
+            return earlier.model
+    return None
+
+
 def plot_stability(results: Sequence[StabilityResult], out_path: str | Path) -> Path:
     """Figure 11: (a) Nyquist curves of OL (eq 19), (b) |G_e/r| (eq 18).
+
+    Each model has its colour and line style; the first is drawn widest and
+    below the others, so a model whose curve lies on an earlier one (within
+    :data:`SAME_CURVE_RTOL`, said in its legend entry: e.g. eq28 on LM1) still
+    shows both.  Solid, dashed ...: positive frequencies; the dotted curve of
+    the same colour is its mirror image (negative frequencies), as the legend
+    says.
 
     Parameters
     ----------
@@ -186,16 +221,21 @@ def plot_stability(results: Sequence[StabilityResult], out_path: str | Path) -> 
     Path
         ``out_path``.
     """
+    from matplotlib.lines import Line2D
+
     fig, (ax_n, ax_e) = plt.subplots(1, 2, figsize=(12.0, 5.5), layout="constrained")
     theta = np.linspace(0.0, 2 * math.pi, 361)
     ax_n.plot(np.cos(theta), np.sin(theta), color="0.6", lw=0.7, ls="--", label="|OL| = 1")
     extent = 1.5
+    n = len(results)
     for i, result in enumerate(results):
-        color = f"C{i}"
+        style = _model_style(i, n)
         ol = np.asarray(result.open_loop)
-        # positive frequencies solid, their mirror image (negative frequencies) dashed
-        ax_n.plot(ol.real, ol.imag, color=color, lw=1.0, label=_margin_label(result))
-        ax_n.plot(ol.real, -ol.imag, color=color, lw=0.6, ls=":")
+        same = _same_curve(results, i)
+        label = _margin_label(result) + (f" (on {same}'s curve)" if same else "")
+        ax_n.plot(ol.real, ol.imag, label=label, **style)
+        ax_n.plot(ol.real, -ol.imag, color=style["color"], lw=0.6, ls=":",
+                  zorder=style["zorder"])
         extent = max(extent, float(np.max(np.abs(ol), initial=0.0)))
         freq = np.asarray(result.freq_hz)
         shown = (freq >= ERROR_XLIM_HZ[0]) & (freq <= ERROR_XLIM_HZ[1])
@@ -203,9 +243,12 @@ def plot_stability(results: Sequence[StabilityResult], out_path: str | Path) -> 
             shown[:] = True
         error = np.abs(np.asarray(result.error_tf))[shown]
         # log axis: an exact zero (model = plant) is left out, not clipped
-        ax_e.loglog(freq[shown], np.where(error > 0, error, np.nan), color=color, lw=1.0,
-                    label=result.model)
+        ax_e.loglog(freq[shown], np.where(error > 0, error, np.nan),
+                    label=result.model + (f" (on {same})" if same else ""), **style)
     ax_n.plot([-1.0], [0.0], "k+", ms=10, mew=1.5, label="-1")
+    if results:  # the dotted curves, explained once for every model
+        ax_n.add_line(Line2D([], [], color="0.3", lw=0.6, ls=":",
+                             label="dotted, same colour: negative frequencies (mirror)"))
     ax_n.set_aspect("equal", adjustable="box")
     lim = 1.05 * extent
     ax_n.set_xlim(-lim, lim)
@@ -221,9 +264,11 @@ def plot_stability(results: Sequence[StabilityResult], out_path: str | Path) -> 
     inset = ax_n.inset_axes((0.1, 0.6, 0.36, 0.36))
     inset.plot(np.cos(theta), np.sin(theta), color="0.6", lw=0.7, ls="--")
     for i, result in enumerate(results):
+        style = _model_style(i, n)
         ol = np.asarray(result.open_loop)
-        inset.plot(ol.real, ol.imag, color=f"C{i}", lw=1.0)
-        inset.plot(ol.real, -ol.imag, color=f"C{i}", lw=0.6, ls=":")
+        inset.plot(ol.real, ol.imag, **style)
+        inset.plot(ol.real, -ol.imag, color=style["color"], lw=0.6, ls=":",
+                   zorder=style["zorder"])
     inset.plot([-1.0], [0.0], "k+", ms=8, mew=1.2)
     inset.set_xlim(-2.0, 1.0)
     inset.set_ylim(-1.5, 1.5)
@@ -241,14 +286,43 @@ def plot_stability(results: Sequence[StabilityResult], out_path: str | Path) -> 
     return _save(fig, Path(out_path))
 
 
-def plot_log(run: dict, out_dir: str | Path, *, band_hz: tuple[float, float], S_t: float,
-             S_f: float, metric_samples: int | None = None) -> list[Path]:
+#: colour of each kind of mark on a log's figure (see :func:`plot_log`)
+MARK_COLORS = {"fault": "tab:red", "stop": "tab:blue", "end": "0.4"}
+
+
+def _mark(ax, marks: Sequence[tuple[float, str, str]], *, labels: bool = True) -> None:
+    """Vertical lines at the ``marks`` (time [s], label, kind), labelled at the top (on
+    the side with more room); with labels, the legend moves to the upper left."""
+    low, high = ax.get_xlim()
+    for t, label, kind in marks:
+        color = MARK_COLORS.get(kind, "0.4")
+        ax.axvline(t, color=color, lw=1.1, ls="--" if kind == "end" else "-", zorder=5)
+        if labels:
+            right = t > 0.5 * (low + high)
+            ax.annotate(label, xy=(t, 1.0), xycoords=("data", "axes fraction"),
+                        xytext=(-4 if right else 4, -4), textcoords="offset points",
+                        ha="right" if right else "left", va="top", fontsize="small",
+                        color=color, zorder=6,
+                        bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none",
+                              "alpha": 0.85})
+    ax.set_xlim(low, high)
+    if labels and marks and ax.get_legend() is not None:
+        ax.legend(loc="upper left", fontsize="small")
+
+
+def plot_log(run: dict, out_dir: str | Path, *, band_hz: tuple[float, float],
+             S_t: float | None, S_f: float | None, metric_samples: int | None = None,
+             outcome: str | None = None, marks: Sequence[tuple[float, str, str]] = (),
+             cover: str | None = None, alarm: bool = False) -> list[Path]:
     """Figures of a daemon run from its log (see :func:`nsbc_rt.service.mcap_read.read_run`).
 
     A log holds what the hard loop saw, not the specimen's states, so the
-    figure has (a) table acceleration vs reference, (b) their Fourier
-    spectra, (c) the drive and its parts u_r / u_sigma and (d) the nonlinear
-    signal sigma, over the samples the run spent RUNNING.
+    figure has (a) table acceleration vs reference and (b) their Fourier
+    spectra over the samples the metrics cover, (c) the drive and its parts
+    u_r / u_sigma and (d) the nonlinear signal sigma (only while RUNNING: the
+    controller computes it there) over the whole log.  The title names the
+    outcome; panels (a), (c) and (d) mark the stop or the trip with a vertical
+    line and its label.
 
     Parameters
     ----------
@@ -259,11 +333,22 @@ def plot_log(run: dict, out_dir: str | Path, *, band_hz: tuple[float, float], S_
     band_hz
         The S_f band, marked on the Fourier spectra [Hz].
     S_t, S_f
-        The run's similarities (eq 25) [%], shown in panel (b); the report
-        (:func:`~nsbc_rt.service.report.report_run`) computes them.
+        The run's similarities (eq 25) [%], shown in panel (b); None: undefined.
+        The report (:func:`~nsbc_rt.service.report.report_run`) computes them.
     metric_samples
         How many RUNNING samples, from the first, the metrics cover (panels
         (a) and (b) show those); None: all of them.
+    outcome
+        How the run ended (e.g. ``FAULT DIVERGENCE at sample 339 (t = 0.339 s)``),
+        in the title.
+    marks
+        ``(time [s], label, kind)`` of the moments to mark; ``kind`` is
+        ``fault``, ``stop`` or ``end`` (its colour, :data:`MARK_COLORS`).
+    cover
+        What the metrics cover (e.g. ``on the 340 samples that ran``), under
+        panel (b)'s title.
+    alarm
+        The title is red (a FAULT).
 
     Returns
     -------
@@ -274,32 +359,48 @@ def plot_log(run: dict, out_dir: str | Path, *, band_hz: tuple[float, float], S_
 
     from nsbc_rt.rt.states import State
 
-    shown = np.flatnonzero(run["state"] == State.RUNNING)[:metric_samples]
+    running = run["state"] == State.RUNNING
+    shown = np.flatnonzero(running)[:metric_samples]
     view = SimpleNamespace(time_s=run["time_s"][shown],
                            reference_accel=run["reference_accel"][shown],
                            table_accel=run["table_accel"][shown],
                            sample_rate_hz=float(run["sample_rate_hz"]), S_t=S_t, S_f=S_f)
     fig = plt.figure(figsize=(13, 8), layout="constrained")
     grid = fig.add_gridspec(2, 3)
-    _panel_time(fig.add_subplot(grid[0, :2]), view)
-    _panel_fourier(fig.add_subplot(grid[0, 2]), view, band_hz)
+    ax = fig.add_subplot(grid[0, :2])
+    _panel_time(ax, view)
+    _mark(ax, marks)
+    ax = fig.add_subplot(grid[0, 2])
+    if shown.size >= 2:
+        _panel_fourier(ax, view, band_hz, title=f"(b) $S_t$ = {format_similarity(S_t)}, $S_f$ = "
+                                                f"{format_similarity(S_f)}"
+                                                + (f"\n{cover}" if cover else ""))
+    else:
+        ax.text(0.5, 0.5, "too few RUNNING samples", ha="center", va="center",
+                transform=ax.transAxes)
+        ax.set_title("(b) Fourier spectra", loc="left")
     ax = fig.add_subplot(grid[1, :2])
     for name, color in (("drive", "black"), ("u_r", "tab:blue"), ("u_sigma", "tab:orange")):
         ax.plot(run["time_s"], 1000 * run[name], lw=0.7, color=color, label=name)
+    ax.legend(loc="upper right", fontsize="small")
+    _mark(ax, marks)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("drive [mm]")
     ax.set_title("(c) drive and its parts", loc="left")
-    ax.legend(loc="upper right", fontsize="small")
     ax.grid(True, alpha=0.3)
     ax = fig.add_subplot(grid[1, 2])
-    ax.plot(run["time_s"], run["sigma"], lw=0.6, color="tab:purple")
+    ax.plot(run["time_s"], np.where(running, run["sigma"], np.nan), lw=0.6,
+            color="tab:purple")
+    _mark(ax, marks, labels=False)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("sigma [m/s$^2$]")
-    ax.set_title("(d) nonlinear signal", loc="left")
+    ax.set_title("(d) nonlinear signal (while RUNNING)", loc="left")
     ax.grid(True, alpha=0.3)
     manifest = run.get("manifest") or {}
-    fig.suptitle(f"run {run['run_id']}: {str(manifest.get('controller', '')).upper()} with "
-                 f"{(manifest.get('model') or {}).get('name', '?')}")
+    title = (f"run {run['run_id']}: {str(manifest.get('controller', '')).upper()} with "
+             f"{(manifest.get('model') or {}).get('name', '?')}")
+    fig.suptitle(title + (f": {outcome}" if outcome else ""),
+                 color="tab:red" if alarm else "black")
     return [_save(fig, Path(out_dir) / f"run_{int(run['run_id']):06d}.png")]
 
 

@@ -82,12 +82,14 @@ def run_hard_loop(tmp_path: Path, config, *, model: str = "LM1", scale: float = 
 
     from nsbc_rt.rt import control_block as cb
     from nsbc_rt.rt.executor import Pacing
+    from nsbc_rt.rt.offline import end_samples_bound
     from nsbc_rt.rt.ring import SAMPLE_FIELDS, EventRing, SampleRing
     from nsbc_rt.rt.states import Command, State
     from nsbc_rt.service.hardloop import HardLoop, open_configured_driver
 
     plan = tmp_path / "plan.npz"
-    n_total = write_plan(plan, config, model, scale) + 3000 + samples_before
+    n_total = (write_plan(plan, config, model, scale) + samples_before
+               + end_samples_bound(config.safety, config.sample_rate_hz))
     samples = SampleRing(tmp_path / "samples", n_total, create=True)
     events = EventRing(tmp_path / "events", 256, create=True)
     control = cb.ControlBlock(tmp_path / "control", create=True)
@@ -197,3 +199,25 @@ def paper_daemon(folder: Path, rig_prefix: str = "test", config_name: str = "pap
                 proc.kill()
                 proc.wait()
         log.close()
+
+
+def assert_log_ends_at_rest(run: dict, safety) -> float:
+    """A logged run ends with the table at rest; returns its speed at the end [m/s].
+
+    ``run`` is :func:`nsbc_rt.service.mcap_read.read_run`'s; the speed is the
+    logged displacement's change over the last 50 ms, as
+    :class:`nsbc_rt.rt.settle.SettleWatch` measures it, and must be at most
+    ``safety.settle_velocity_mps``; the drive of the last rows is zero.
+    """
+    from nsbc_rt.rt.settle import SETTLE_WINDOW_S
+
+    fs = float(run["sample_rate_hz"])
+    window = round(SETTLE_WINDOW_S * fs)
+    disp = run["table_disp"]
+    speed = abs(float(disp[-1] - disp[-1 - window])) * fs / window
+    assert speed <= safety.settle_velocity_mps, (
+        f"the log ends with the table at {speed * 1e3:.2f} mm/s "
+        f"(settle threshold {safety.settle_velocity_mps * 1e3:.2f} mm/s)")
+    assert not run["drive"][-window:].any(), "the drive is not zero at the end of the log"
+    assert run["run_end"] is not None and run["run_end"]["settled"], run["run_end"]
+    return speed

@@ -38,7 +38,11 @@ _spec.loader.exec_module(cli_latency)
 
 #: top-level packages a client command must not import
 HEAVY = ("numpy", "scipy", "numba", "matplotlib")
-#: runs nsbc_rt.cli.main(argv) and reports the heavy modules it imported on stderr
+#: modules whose import is a sizeable part of a client command's start-up budget
+#: (docs/BENCHMARKS.md (f)): the whole config loader, TOML, dataclasses, typing
+COSTLY = ("nsbc_rt.config.loader", "tomllib", "dataclasses", "inspect", "typing")
+#: runs nsbc_rt.cli.main(argv) and reports the heavy and the costly modules it imported
+#: on stderr
 _PROBE = f"""
 import json, sys
 from nsbc_rt.cli import main
@@ -48,18 +52,30 @@ except SystemExit as exc:
     code = exc.code
 heavy = sorted(m for m in sys.modules if m.partition(".")[0] in {HEAVY!r})
 print("HEAVY=" + json.dumps(heavy), file=sys.stderr)
+print("COSTLY=" + json.dumps(sorted(m for m in {COSTLY!r} if m in sys.modules)),
+      file=sys.stderr)
 sys.exit(code)
 """
 
 
-def _probe(*args: str) -> tuple[subprocess.CompletedProcess, list[str]]:
+def _probe(*args: str, config: Path | None = None, costly: list | None = None
+           ) -> tuple[subprocess.CompletedProcess, list[str]]:
+    """``nsbc_rt.cli.main(args)`` in a fresh interpreter: the process, the heavy modules
+    it imported; the costly ones are appended to ``costly`` when it is given."""
+    env = {k: v for k, v in os.environ.items() if k != "NSBC_RT_CONFIG"}
+    if config is not None:
+        env["NSBC_RT_CONFIG"] = str(config)
     done = subprocess.run([sys.executable, "-c", _PROBE, *args], capture_output=True,
-                          text=True, timeout=60)
+                          text=True, timeout=60, env=env)
     lines = done.stderr.splitlines()
-    marker = [line for line in lines if line.startswith("HEAVY=")]
-    assert marker, done.stderr
-    done.stderr = "\n".join(line for line in lines if not line.startswith("HEAVY="))
-    return done, json.loads(marker[0][len("HEAVY="):])
+    markers = {line.partition("=")[0]: json.loads(line.partition("=")[2]) for line in lines
+               if line.startswith(("HEAVY=", "COSTLY="))}
+    assert set(markers) == {"HEAVY", "COSTLY"}, done.stderr
+    done.stderr = "\n".join(line for line in lines
+                            if not line.startswith(("HEAVY=", "COSTLY=")))
+    if costly is not None:
+        costly.extend(markers["COSTLY"])
+    return done, markers["HEAVY"]
 
 
 def _client_config(folder: Path, rig: str, port: int, extra: str = "") -> Path:
@@ -82,26 +98,41 @@ def test_client_commands_reach_the_daemon_without_the_numerical_stack(tmp_path):
     def reply(query) -> None:
         name = str(query.key_expr).rsplit("/", 1)[-1]
         asked.append(name)
-        answer = {"ok": True, "state": "IDLE"}
+        answer = {"ok": True, "state": "IDLE", "rig": rig}
         if name != "status":
             answer["message"] = f"{name} done"
         query.reply(query.key_expr, json.dumps(answer).encode())
 
     queryable = session.declare_queryable(f"nsbc/{rig}/cmd/*", reply)
+    names = [name for name, _, _ in client_commands.COMMANDS]
     try:
-        for name, _ in client_commands.COMMANDS:
-            done, heavy = _probe(name, "--config", str(config))
+        for name in names:
+            costly: list[str] = []
+            done, heavy = _probe(name, "--config", str(config), costly=costly)
             assert done.returncode == 0, done.stderr
             assert heavy == [], f"nsbc-rt {name} imported {heavy}"
+            assert costly == [], f"nsbc-rt {name} imported {costly}"
             if name == "status":
-                assert json.loads(done.stdout)["state"] == "IDLE"
+                assert done.stdout.startswith(f"{rig}: IDLE, nothing loaded\n"), done.stdout
             else:
-                assert done.stdout.strip() == f"{name}: {name} done (state IDLE)"
-        assert asked == [name for name, _ in client_commands.COMMANDS]
+                assert done.stdout.strip() == f"{name} done (state IDLE)"
+        done, heavy = _probe("status", "--json", config=config)  # found: $NSBC_RT_CONFIG
+        assert json.loads(done.stdout)["state"] == "IDLE" and heavy == []
+        # the console script, which leaves without the interpreter's teardown: the whole
+        # reply reaches the pipe, and the exit code is the command's
+        done = subprocess.run([*cli(), "abort", "--json", "--config", str(config)],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0 and done.stderr == "", done.stderr
+        assert json.loads(done.stdout) == {"ok": True, "state": "IDLE", "rig": rig,
+                                           "message": "abort done"}
+        assert asked == [*names, "status", "abort"]
     finally:
         close_session(session, undeclare=[queryable])
     done, heavy = _probe("--version")
     assert done.returncode == 0 and done.stdout.startswith("nsbc-rt ") and heavy == []
+    done, heavy = _probe("config", "show", "--config", str(config))
+    assert done.returncode == 0 and done.stdout.startswith(f"{config} (from --config ")
+    assert heavy == []
 
 
 def test_client_command_without_a_daemon_is_one_line_and_no_numpy(tmp_path):
@@ -114,14 +145,45 @@ def test_client_command_without_a_daemon_is_one_line_and_no_numpy(tmp_path):
     assert len(done.stderr.splitlines()) == 1
 
 
+def test_a_client_command_as_the_program_leaves_without_teardown(tmp_path, monkeypatch,
+                                                                capsys):
+    """``main()`` as the console script calls it: a client command flushes its output and
+    ends with ``os._exit``; with ``argv`` (a test, a script) it returns its code."""
+    from nsbc_rt import cli as cli_module
+
+    class LeftError(Exception):
+        pass
+
+    left: list[int] = []
+
+    def fake_exit(code: int) -> None:
+        left.append(code)
+        raise LeftError
+
+    config = _client_config(tmp_path, "leaves", free_port())
+    monkeypatch.setattr(os, "_exit", fake_exit)
+    monkeypatch.setattr(sys, "argv", ["nsbc-rt", "config", "show", "--config", str(config)])
+    with pytest.raises(LeftError):
+        cli_module.main()
+    assert left == [0] and capsys.readouterr().out.startswith(f"{config} (from --config ")
+    monkeypatch.setattr(sys, "argv", ["nsbc-rt", "config", "show", "--config",
+                                      str(tmp_path / "missing.toml")])
+    with pytest.raises(LeftError):
+        cli_module.main()
+    assert left == [0, 2]
+    assert cli_module.main(["config", "show", "--config", str(config)]) == 0
+    assert left == [0, 2]  # returned: no os._exit
+
+
 def test_the_client_parser_is_the_full_parsers_subset():
     """The fast path parses a client command exactly as the full parser does."""
     from nsbc_rt.cli import build_client_parser, build_parser
 
     for argv in (["abort", "--config", "x.toml", "--json"], ["status", "--wait", "2"],
-                 ["estop", "--config", "x.toml", "--timeout", "0.5"]):
-        fast, full = build_client_parser().parse_args(argv), build_parser().parse_args(argv)
-        assert vars(fast) == vars(full)
+                 ["estop", "--config", "x.toml", "--timeout", "0.5"], ["config", "show"]):
+        full = vars(build_parser().parse_args(argv))
+        assert vars(build_client_parser().parse_args(argv)) == full
+        assert vars(build_client_parser(only=argv[0]).parse_args(argv)) == full
 
 
 def test_read_daemon_config_validates_only_the_daemon_table(tmp_path):

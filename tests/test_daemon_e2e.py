@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import cli, paper_daemon
+from helpers import assert_log_ends_at_rest, cli, paper_daemon
 
 from nsbc_rt.config import load_config
 from nsbc_rt.records import read_record
@@ -53,6 +53,7 @@ def test_run_kobe_80_percent_through_the_daemon(daemon, record_path):
     assert run["sample"].size == run["run_end"]["samples"]
     running = run["state"] == 3
     assert np.count_nonzero(running) == n_reference  # duration x rate
+    assert_log_ends_at_rest(run, loaded.safety)  # the run ended once the table had settled
     # the log holds what re-simulates the run: the manifest's reference is the one played
     np.testing.assert_allclose(run["manifest"]["reference"]["reference_accel"],
                                reference.accel_mps2, rtol=0, atol=1e-12)

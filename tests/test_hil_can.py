@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import cli, free_port
+from helpers import assert_log_ends_at_rest, cli, free_port
 
 from nsbc_rt.config import load_config
 from nsbc_rt.records import read_record
@@ -176,6 +176,7 @@ def _check_complete_log(summary: dict, n_reference: int) -> dict:
     assert run["complete"] and run["dropped"] == 0
     np.testing.assert_array_equal(run["sample"], np.arange(run["sample"].size))
     assert np.count_nonzero(run["state"] == RUNNING) == n_reference
+    assert_log_ends_at_rest(run, load_config(HIL).safety)  # the table settled before the end
     return run
 
 

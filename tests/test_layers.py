@@ -53,7 +53,9 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     # the CLI's subcommands with a module of their own
     ("nsbc_rt.commands",),
     # the command line
-    ("nsbc_rt.cli", "nsbc_rt.__main__"),
+    ("nsbc_rt.cli",),
+    # python -m nsbc_rt: runs the command line
+    ("nsbc_rt.__main__",),
 )
 
 #: the backends: a column beside the core, not a layer in it

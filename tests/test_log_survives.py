@@ -24,11 +24,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zstandard
 from helpers import tmpfs
-from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import Chunk
-from mcap.stream_reader import breakup_chunk
 from test_mcap_log import Producer, rows_of
 
 from nsbc_rt import cli
@@ -36,9 +34,10 @@ from nsbc_rt.config import load_config
 from nsbc_rt.errors import ConfigError, NsbcError
 from nsbc_rt.rt.control_block import ControlBlock
 from nsbc_rt.rt.ring import F_SAMPLE, FIELD_INDEX, N_FIELDS
-from nsbc_rt.service import diskspace, log_recover, retention
+from nsbc_rt.service import diskspace, log_recover, mcap_logger, retention
 from nsbc_rt.service import mcap_log as ml
 from nsbc_rt.service import mcap_read as mr
+from nsbc_rt.service.mcap_records import parse_records
 
 MIB = 1024 * 1024
 REPO = Path(__file__).resolve().parents[1]
@@ -145,7 +144,8 @@ def recovered_rows(path: Path) -> tuple[np.ndarray, list[dict], dict]:
                 blocks.append(mr.decode_block(message.data))
             elif channel.topic == mr.EVENTS_TOPIC:
                 events.append(json.loads(message.data))
-        attachments = {a.name: a.data for a in reader.iter_attachments()}
+        attachments = {a.name: zstandard.decompress(a.data) if a.name.endswith(".zst")
+                       else a.data for a in reader.iter_attachments()}
     rows = np.concatenate(blocks) if blocks else np.empty((0, N_FIELDS))
     return rows, events, attachments
 
@@ -165,8 +165,8 @@ def chunk_samples(path: Path) -> list[tuple[int, int]]:
         summary = make_reader(f).get_summary()
         samples = {c.id for c in summary.channels.values() if c.topic == mr.SAMPLES_TOPIC}
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            f.seek(ci.chunk_start_offset + 9)
-            records = breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
+            f.seek(ci.chunk_start_offset)
+            records = parse_records(f.read(ci.chunk_length))
             n = sum(mr.decode_block(r.data).shape[0] for r in records
                     if getattr(r, "channel_id", None) in samples)
             out.append((ci.chunk_start_offset + ci.chunk_length, n))
@@ -274,7 +274,7 @@ def test_disk_full_mid_run_sets_log_fault_and_the_logger_lives_on(
     n = assert_prefix_as_pushed(rows, prod.fs)
     assert n == rec.samples >= sum(b.shape[0] for b in mr.read_part(part1).blocks) >= on_disk
     assert events[0]["type"] == "run_start"
-    assert attachments["manifest.json"] == (tmp_path / "run-1.manifest.json").read_bytes()
+    assert attachments["manifest.json.zst"] == (tmp_path / "run-1.manifest.json").read_bytes()
 
 
 def test_open_failure_at_run_start_skips_the_run_without_a_traceback(
@@ -290,7 +290,7 @@ def test_open_failure_at_run_start_skips_the_run_without_a_traceback(
     def refuse(*args, **kwargs):
         raise OSError(errno.EIO, "Input/output error")
 
-    monkeypatch.setattr(ml, "_PartWriter", refuse)
+    monkeypatch.setattr(mcap_logger, "_PartWriter", refuse)
     prod.start_run(4)
     prod.push(3000)
     logger.poll()
@@ -410,7 +410,7 @@ def test_recover_a_part_truncated_at_ten_random_offsets(producer, tmp_path, comp
         n = assert_prefix_as_pushed(rows, prod.fs)
         assert in_complete_chunks <= n == rec.samples <= 6000
         salvaged_any |= n > in_complete_chunks
-        assert attachments["manifest.json"] == (tmp_path / "run-5.manifest.json").read_bytes()
+        assert attachments["manifest.json.zst"] == (tmp_path / "run-5.manifest.json").read_bytes()
         assert [e["type"] for e in events][:2] == ["run_start", "state"]
         part = mr.read_part(tmp_path / f"rec{cut}.mcap")  # the project's reader too
         assert part.run["run_id"] == "5" and not part.truncated

@@ -20,11 +20,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zstandard
 from mcap.reader import NonSeekingReader, make_reader
 
 from nsbc_rt.rt.ring import FIELD_INDEX, N_FIELDS, SAMPLE_FIELDS, EventRing, SampleRing
+from nsbc_rt.service import mcap_encode
 from nsbc_rt.service import mcap_log as ml
 from nsbc_rt.service import mcap_read as mr
+
+#: CLOCK_MONOTONIC when the test producer's sample 0 "started" [s]
+MONO0 = round(time.monotonic(), 3)
 
 
 def row_of(k: int, fs: float) -> np.ndarray:
@@ -34,6 +39,8 @@ def row_of(k: int, fs: float) -> np.ndarray:
     row[FIELD_INDEX["time_s"]] = k / fs
     row[FIELD_INDEX["wake_latency_us"]] = k % 37
     row[FIELD_INDEX["state"]] = 3.0  # RUNNING: the rows of a run
+    row[FIELD_INDEX["fault_flags"]] = 1 << 7 if k % 97 == 5 else 0
+    row[FIELD_INDEX["cycle_start_s"]] = MONO0 + k / fs + 1e-4 * (k % 3)  # a little jitter
     return row
 
 
@@ -72,7 +79,9 @@ class Producer:
         info = {"run_id": run_id, "manifest": str(path)}
         Path(f"{self.samples.path}.run.json").write_text(json.dumps(info))
         self.samples.reset(run_id)
-        self.event("run_start", sample_rate_hz=self.fs, **info)
+        # sample 0's wall clock, as the loop's wall_time says it: MONO0 on the wall clock
+        t0 = time.time_ns() - round((time.monotonic() - MONO0) * 1e9)
+        self.event("run_start", sample_rate_hz=self.fs, t0_unix_ns=t0, **info)
         return path
 
     def push(self, n: int) -> None:
@@ -172,7 +181,7 @@ def test_block_codec_round_trip_and_layout():
 
 
 def test_cdr_blocks_decode_with_foxglove_ros2_decoder(tmp_path):
-    mcap_ros2 = pytest.importorskip("mcap_ros2.decoder", reason="mcap-ros2-support not installed")
+    import mcap_ros2.decoder as mcap_ros2  # mcap-ros2-support, in the [test] extra
     from mcap.writer import Writer
 
     rows = rows_of(np.arange(50), 500.0)
@@ -196,20 +205,62 @@ def test_schema_files_match_the_ring_layout():
     for path in mr.SCHEMA_DIR.glob("*.json"):
         json.loads(path.read_text())
     props = json.loads((mr.SCHEMA_DIR / "samples_decimated.schema.json").read_text())["properties"]
-    assert list(props) == [*SAMPLE_FIELDS, "wake_latency_us_max", "compute_us_max"]
+    assert list(props) == [*SAMPLE_FIELDS, *mcap_encode.PLOT_EXTRA_FIELDS]
+    assert mcap_encode.plot_fields() == list(props)
 
 
-def test_decimator_keeps_one_in_d_with_window_maxima():
+def test_decimator_keeps_one_in_d_with_window_maxima_and_flags():
     fs, d = 1000.0, 10
     rows = rows_of(np.arange(95), fs)
     dec = ml._Decimator(d)
-    out = dec(rows[:33]) + dec(rows[33:61]) + dec(rows[61:])
-    kept = [int(r[0]) for r, _ in out]
+    out = []
+    for lo, hi in ((0, 33), (33, 61), (61, 95)):
+        out += [(lo + i, maxes, flags) for i, maxes, flags in dec(rows[lo:hi])]
+    kept = [int(rows[i, 0]) for i, _, _ in out]
     assert kept == list(range(0, 95, d))
     lat = rows[:, FIELD_INDEX["wake_latency_us"]]
-    for row, maxes in out:
-        k = int(row[0])
-        assert maxes[0] == lat[max(0, k - d + 1):k + 1].max()
+    flags = rows[:, FIELD_INDEX["fault_flags"]].astype(int)
+    for i, maxes, ored in out:
+        k = int(rows[i, 0])
+        window = slice(max(0, k - d + 1), k + 1)
+        assert maxes[0] == lat[window].max()
+        assert ored == np.bitwise_or.reduce(flags[window])
+    assert any(ored for _, _, ored in out)  # sample 5's flag shows at sample 10
+
+
+def test_plot_message_leaves_out_what_json_cannot_carry():
+    row = row_of(20, 1000.0)
+    row[FIELD_INDEX["sigma"]] = np.nan
+    row[FIELD_INDEX["table_accel"]] = np.inf
+    msg = json.loads(mcap_encode.plot_message(row, np.array([3.0, np.nan]), 1 << 7 | 1))
+    assert "sigma" not in msg and "table_accel" not in msg and "compute_us_max" not in msg
+    assert msg["sample"] == 20 and isinstance(msg["sample"], int)
+    assert msg["state_name"] == "RUNNING" and msg["faults"] == "DRIVE_STROKE,DIVERGENCE"
+    assert msg["fault_flags_any"] == 129 and msg["wake_latency_us_max"] == 3.0
+
+
+def test_a_format_1_file_is_still_read(tmp_path):
+    """Format 1: the manifest attached uncompressed as manifest.json, no clock offset."""
+    from mcap.writer import Writer
+
+    manifest = json.dumps({"sample_rate_hz": 500.0, "rig": "old"}).encode()
+    path = tmp_path / "run_000001.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("nsbc_run", {"format": "nsbc-rt-log/1", "run_id": "1",
+                                    "run_key": "1/m", "sample_rate_hz": "500.0",
+                                    "t0_unix_ns": "123"})
+        w.add_attachment(0, 0, "manifest.json", "application/json", manifest)
+        sid = w.register_schema("nsbc_rt/msg/SampleBlock", "ros2msg",
+                                ml.sample_block_msgdef().encode())
+        cid = w.register_channel(mr.SAMPLES_TOPIC, "cdr", sid)
+        w.add_message(cid, 1, ml.encode_block(rows_of(np.arange(30), 500.0)), 1)
+        w.finish()
+    run = mr.read_run(path)
+    assert run["manifest"] == {"sample_rate_hz": 500.0, "rig": "old"}
+    assert run["monotonic_to_unix_ns"] is None and run["t0_unix_ns"] == 123
+    np.testing.assert_array_equal(run["sample"], np.arange(30))
 
 
 # ------------------------------------------------------------------------- runs
@@ -253,11 +304,12 @@ def test_full_run_every_sample_manifest_and_events(producer, logger_proc, tmp_pa
         assert sum(len(b) for b in blocks) == n and max(len(b) for b in blocks) == 50
         assert counts[mr.DECIMATED_TOPIC] == len(range(0, n, 10))
         assert stats.chunk_count >= 2
-        attachments = {a.name: a.data for a in reader.iter_attachments()}
-        assert attachments["manifest.json"] == manifest_path.read_bytes()
-        assert attachments["config.toml"].decode() == prod.manifest["config_toml"]
-        ref = np.load(io.BytesIO(attachments["reference.npy"]))
-        np.testing.assert_array_equal(ref[:, 2], prod.manifest["reference"]["reference_disp"])
+        attachments = {a.name: a for a in reader.iter_attachments()}
+        assert list(attachments) == ["manifest.json.zst"]  # the reference and config once
+        manifest = attachments["manifest.json.zst"]
+        assert manifest.media_type == "application/zstd"
+        assert zstandard.decompress(manifest.data) == manifest_path.read_bytes()
+        assert len(manifest.data) < len(manifest_path.read_bytes())
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
         assert metadata["nsbc_summary"]["samples_written"] == str(n)
         assert metadata["nsbc_summary"]["ended"] == "true"
@@ -266,6 +318,14 @@ def test_full_run_every_sample_manifest_and_events(producer, logger_proc, tmp_pa
         assert [d["sample"] for d in dec] == list(range(0, n, 10))
         times = [m.log_time for _, _, m in reader.iter_messages(mr.SAMPLES_TOPIC)]
         assert times == sorted(times)
+        # wall clock: the row's cycle_start_s through one offset, taken when the part opened
+        offset = int(metadata["nsbc_run"]["monotonic_to_unix_ns"])
+        starts = [b[0, FIELD_INDEX["cycle_start_s"]] for b in blocks]
+        assert times == [offset + round(c * 1e9) for c in starts]
+        assert abs(offset - (time.time_ns() - time.monotonic_ns())) < 5e9
+        logs = [json.loads(m.data) for _, _, m in reader.iter_messages(mr.LOG_TOPIC)]
+        assert [lg["level"] for lg in logs] == [2, 4, 2, 1]  # start, fault, end, summary
+        assert "fault" in logs[1]["message"] and logs[1]["name"] == "nsbc-rt/loop"
 
 
 def test_rows_after_the_run_are_not_logged(producer, logger_proc, tmp_path):
@@ -342,7 +402,27 @@ def test_sigkill_then_restart_holds_every_sample_once(producer, logger_proc, tmp
     assert "logger_events_dropped" in kinds  # events overwritten while no logger ran
     meta1, meta2 = (mr.read_part(p).run for p in (part1, part2))
     assert meta1["run_key"] == meta2["run_key"] and meta1["t0_unix_ns"] == meta2["t0_unix_ns"]
+    assert meta1["monotonic_to_unix_ns"] == meta2["monotonic_to_unix_ns"]  # one clock
     assert int(meta2["first_sample"]) == m  # starts right after the last sample on disk
+    said = Path(second.err.name).read_text()
+    assert f"run 7: resuming after run_000007.mcap from sample {m}" in said, said
+
+
+def test_a_logger_started_during_a_run_writes_it_from_sample_0(producer, logger_proc,
+                                                                tmp_path):
+    """Nothing to resume (no part on disk): the logger says it writes the run."""
+    out = tmp_path / "logs"
+    prod = producer(fs=1000.0)
+    prod.start_run(9)
+    prod.push(500)
+    proc = logger_proc(out)
+    prod.push(500)
+    prod.end_run()
+    run = wait_complete(out / "run_000009.mcap")
+    stop(proc)
+    np.testing.assert_array_equal(run["sample"], np.arange(1000))
+    said = Path(proc.err.name).read_text()
+    assert "run 9: writing" in said and "resuming" not in said, said
 
 
 def test_overrun_while_logger_is_stopped_counts_dropped(producer, logger_proc, tmp_path):
@@ -436,9 +516,10 @@ def test_reused_run_id_and_ring_reset_never_overwrite(producer, tmp_path):
 
 
 def test_mcap_cli_accepts_the_file(producer, tmp_path):
-    cli = shutil.which("mcap")
-    if cli is None:
-        pytest.skip("the mcap CLI is not installed (not downloaded by the tests)")
+    """The Go ``mcap`` CLI where it is installed, else ``pymcap-cli`` (the [test] extra)."""
+    cli = shutil.which("mcap") or str(Path(sys.executable).with_name("pymcap-cli"))
+    if not Path(cli).exists():
+        pytest.skip("neither the mcap CLI nor pymcap-cli is installed")
     out = tmp_path / "logs"
     prod = producer(fs=1000.0)
     stop_event, thread, _ = run_in_thread(prod, out)
@@ -451,7 +532,7 @@ def test_mcap_cli_accepts_the_file(producer, tmp_path):
     path = str(out / "run_000001.mcap")
     subprocess.run([cli, "doctor", path], check=True, capture_output=True)
     info = subprocess.run([cli, "info", path], check=True, capture_output=True, text=True)
-    assert mr.SAMPLES_TOPIC in info.stdout
+    assert mr.SAMPLES_TOPIC in info.stdout and mr.LOG_TOPIC in info.stdout
 
 
 @pytest.mark.slow

@@ -148,7 +148,7 @@ def test_sparkline_follows_the_values():
 def test_signal_window_keeps_one_second_and_restarts_with_a_run():
     window = mon.SignalWindow(1.0)
     rows = make_rows(0, 3000)
-    names = {name: rows[:, _F[name]] for name in mon._KEPT}
+    names = {name: rows[:, _F[name]] for name in mon.KEPT}
     for start in range(0, 3000, 50):
         window.add(0, {k: v[start:start + 50] for k, v in names.items()})
     arrays = window.arrays()
@@ -168,7 +168,7 @@ def test_render_shows_status_signals_and_faults():
               "latency_max_run_us": 1200.0, "compute_us": {"p50": 8.0, "p99": 9.5, "max": 30.0}}
     event = {"version": 1, "event": {"type": "fault", "faults": ["drive_stroke"], "run_id": 4}}
     snap = mon.Snapshot(status=status, status_age_s=0.1,
-                        signals={k: rows[:, _F[k]] for k in mon._KEPT}, batches=20,
+                        signals={k: rows[:, _F[k]] for k in mon.KEPT}, batches=20,
                         batch_rate_hz=50.0, last_event=event)
     text = mon.render(snap, rig="r1", endpoint="tcp/127.0.0.1:7447")
     assert "rig r1" in text and "state RAMP_DOWN" in text and "run 4" in text
@@ -232,7 +232,7 @@ def test_once_against_a_real_publisher(shm, hub):
     s_t = float(re.search(r"S_t ([\d.]+) %", text).group(1))
     assert math.isclose(s_t, 100.0 / (1.0 + 0.05 ** 2), abs_tol=0.01)  # table = 0.95 x ref
     assert re.search(r"S_f [\d.]+ %", text)
-    assert "overruns 0" in text and "dropped 0 (total 0)" in text and "faults none" in text
+    assert "overruns 0" in text and "dropped 0 (total 0)" in text and "faults   none" in text
     latency = re.search(r"latency p50 ([\d.]+)  p99 ([\d.]+)  max ([\d.]+) us", text)
     assert latency and 20.0 <= float(latency.group(1)) <= 69.0
     assert float(latency.group(3)) == 69.0
@@ -309,3 +309,69 @@ def test_terminal_view_redraws_in_place_and_restores_the_cursor(hub):
     text = out.getvalue()
     assert text.startswith("\x1b[?25l") and text.endswith("\x1b[?25h")
     assert 3 <= text.count("\x1b[H\x1b[J") <= 6  # ~5 redraws a second
+
+
+# --------------------------------------------------------------------------- latched faults
+def _envelope(event: dict) -> bytes:
+    return json.dumps({"version": 1, "event": event}).encode()
+
+
+def test_render_shows_the_latched_faults_and_the_outcome_not_the_latest_row():
+    """After a trip the latest rows carry no flags; the daemon's latched set is shown."""
+    status = {"state": "FAULT", "run_id": 1, "run_samples": 340, "reference_samples": 11500,
+              "progress": 340 / 11500, "S_t": 0.0116, "S_f": 0.43, "S_f_samples": 340,
+              "fault_flags": 0}
+    daemon = {"ok": True, "state": "FAULT", "fault_flags": 128, "fault_names": ["DIVERGENCE"],
+              "fault_sample": 339, "fault_time_s": 0.339, "outcome": "FAULT",
+              "outcome_text": "FAULT DIVERGENCE at sample 339 (t = 0.339 s)"}
+    state = mon.MonitorState()
+    state.on_status(json.dumps({"version": 1, **status}).encode())
+    state.on_daemon_status(json.dumps(daemon).encode())
+    text = mon.render(state.snapshot(), rig="r1")
+    assert ("faults   DIVERGENCE (0x80) at sample 339 (t = 0.339 s), latched until "
+            "`nsbc-rt clear`") in text
+    assert "outcome  FAULT DIVERGENCE at sample 339 (t = 0.339 s)" in text
+    assert "faults   none" not in text
+    assert "S_t 0.012 %   S_f 0.43 % (on 340 samples of the last run)" in text
+
+
+def test_fault_events_latch_at_once_and_a_clear_or_a_start_releases_them():
+    state = mon.MonitorState()
+    state.on_status(json.dumps({"version": 1, "state": "RUNNING", "fault_flags": 0}).encode())
+    state.on_daemon_status(json.dumps({"ok": True, "fault_flags": 0, "fault_names": [],
+                                       "fault_sample": None}).encode())
+    assert state.snapshot().faults.names == ()
+    time.sleep(0.01)  # the event comes after the daemon's last reply
+    state.on_event(_envelope({"type": "run_start", "run_id": 1, "sample_rate_hz": 1000.0,
+                              "sample": 0}))
+    state.on_event(_envelope({"type": "fault", "faults": ["SENSOR_NAN"], "flags": 16,
+                              "sample": 3000, "run_id": 1}))
+    state.on_event(_envelope({"type": "fault", "faults": ["STALL"], "flags": 512,
+                              "sample": 3100, "run_id": 1}))
+    faults = state.snapshot().faults
+    assert faults.source == "events" and faults.names == ("SENSOR_NAN", "STALL")
+    assert faults.flags == 16 | 512 and faults.sample == 3000 and faults.time_s == 3.0
+    assert state.wake.is_set()             # the daemon is asked again at once
+    state.on_status(json.dumps({"version": 1, "state": "FAULT", "fault_flags": 0}).encode())
+    assert state.snapshot().faults.names == ("SENSOR_NAN", "STALL")  # not the row's 0
+    time.sleep(0.01)
+    state.on_event(_envelope({"type": "state", "previous": "FAULT", "state": "IDLE"}))
+    assert state.snapshot().faults.names == ()
+    text = mon.render(state.snapshot())
+    assert "faults   none" in text
+
+
+def test_sigma_is_not_shown_outside_running():
+    rows = make_rows(0, 1000)
+    rows[500:, _F["state"]] = int(State.IDLE)       # the run ended half-way
+    signals = {k: rows[:, _F[k]] for k in mon.KEPT}
+    status = {"state": "IDLE", "fault_flags": 0}
+    text = mon.render(mon.Snapshot(status=status, status_age_s=0.1, signals=signals))
+    match = re.search(r"^sigma\s+\S+\s+(\S+)\s+(\S+)\s+(.*)$", text, re.MULTILINE)
+    assert match and match.group(1) == "-", text   # latest: not computed now
+    assert float(match.group(2)) == SIGMA           # rms of the running half
+    rows[:, _F["state"]] = int(State.IDLE)
+    signals = {k: rows[:, _F[k]] for k in mon.KEPT}
+    text = mon.render(mon.Snapshot(status=status, status_age_s=0.1, signals=signals))
+    assert re.search(r"^sigma\s+\S+\s+-\s+-\s+\(not running\)$", text, re.MULTILINE), text
+    assert signal_row(text, "table accel")[1] > 0   # measured signals still shown

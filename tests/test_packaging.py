@@ -160,7 +160,7 @@ def wheel(workdir: Path) -> Path:
     """The wheel, built from a copy of the sources (no ``build/`` left in the repository)."""
     src = workdir / "src"
     src.mkdir()
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
         shutil.copy2(ROOT / name, src / name)
     for folder in set(PACKAGE_DIR.values()):
         shutil.copytree(ROOT / folder, src / folder,
@@ -202,6 +202,19 @@ def test_wheel_holds_every_module_and_nothing_else(wheel: Path) -> None:
         for py in folder.glob("*.py"):
             in_tree.add("/".join([*package.split("."), py.name]))
     assert in_wheel == in_tree
+
+
+@pytest.mark.slow
+def test_wheel_holds_the_license(wheel: Path) -> None:
+    """LICENSE (MIT) is in the dist-info and the metadata names it."""
+    info = _dist_info(wheel)
+    (license_name,) = [n for n in _wheel_names(wheel) if n.startswith(f"{info}/")
+                       and n.rsplit("/", 1)[-1] == "LICENSE"]
+    with zipfile.ZipFile(wheel) as zf:
+        assert zf.read(license_name) == (ROOT / "LICENSE").read_bytes()
+        metadata = zf.read(f"{info}/METADATA").decode()
+    assert "License-File: LICENSE" in metadata.splitlines()
+    assert (ROOT / "LICENSE").read_text().startswith("MIT License")
 
 
 @pytest.mark.slow

@@ -2,10 +2,10 @@
 
 References used below:
 
-* the record collection's README (beside the records, ``$NSBC_RECORDS``): npts, dt,
-  PGA and its time for each real file, measured with independent scripts;
+* docs/RECORDS.md, "Facts the record tests check": npts, dt, PGA and its time for
+  each real file, established independently of this reader;
 * the 2-column ``elcentro1940_ns_timeacc.dat`` (read with ``numpy.loadtxt``),
-  which the README states holds exactly the Peknold file's values;
+  which holds exactly the Peknold file's values (the same section);
 * closed forms: the quintic rest correction solved with ``numpy.linalg.solve``;
 * ``scipy.integrate.cumulative_trapezoid`` for integration.
 """
@@ -38,15 +38,15 @@ from nsbc_rt.records.prepare import integrate_to_rest
 KOBE = "kobe1995_jma_ns.AT2"
 SF_BAND_HZ = MetricsConfig().band_hz  # the S_f band of the runs [Hz]
 
-# From the record collection's README, "Summary" table: npts, dt [s], |PGA| [g] (4 digits),
+# docs/RECORDS.md, "Facts the record tests check": npts, dt [s], |PGA| [g] (4 digits),
 # |PGA| [m/s^2] (3 digits), time of the peak [s], sign of the peak sample.
-README_AT2 = {
+MEASURED_AT2 = {
     KOBE: (7500, 0.020, 0.8342, 8.181, 8.52, -1),
     "elcentro1940_ns_ngawest2.AT2": (5372, 0.010, 0.2808, 2.754, 2.18, -1),
     "elcentro1940_ns_peknold.AT2": (1559, 0.020, 0.3188, 3.127, 2.02, -1),
     "taft1952_021.AT2": (5435, 0.010, 0.1589, 1.558, 9.14, -1),
 }
-README_STYLE = {  # header quotes in the README's per-file notes
+HEADER_STYLE = {  # the header fields each file's first lines carry
     KOBE: ("peer-nga-west2", "Kobe Japan", "KJMA", "0"),
     "elcentro1940_ns_ngawest2.AT2": ("peer-nga-west2", "Imperial Valley-02",
                                      "El Centro Array #9", "180"),
@@ -59,15 +59,15 @@ README_STYLE = {  # header quotes in the README's per-file notes
 def test_every_shared_at2_parses_and_is_checked(records_dir: Path) -> None:
     names = sorted(p.name for p in records_dir.glob("*.AT2"))
     assert names, "no .AT2 in the shared records"
-    assert set(names) == set(README_AT2), "a shared .AT2 is not in README_AT2 (add its values)"
+    assert set(names) == set(MEASURED_AT2), "a shared .AT2 is not in MEASURED_AT2 (add its values)"
     for name in names:
         record = read_record(records_dir / name)
         assert record.metadata["format"] == "peer-at2"
 
 
-@pytest.mark.parametrize("name", sorted(README_AT2))
+@pytest.mark.parametrize("name", sorted(MEASURED_AT2))
 def test_at2_matches_readme(record_path, name: str) -> None:
-    npts, dt, pga_g, pga_mps2, peak_time, sign = README_AT2[name]
+    npts, dt, pga_g, pga_mps2, peak_time, sign = MEASURED_AT2[name]
     record = read_record(record_path(name))
     assert record.npts == npts == record.metadata["npts"]
     assert record.dt_s == pytest.approx(dt, rel=1e-12)
@@ -80,9 +80,9 @@ def test_at2_matches_readme(record_path, name: str) -> None:
     assert record.accel_mps2.dtype == np.float64
 
 
-@pytest.mark.parametrize("name", sorted(README_STYLE))
+@pytest.mark.parametrize("name", sorted(HEADER_STYLE))
 def test_at2_metadata(record_path, name: str) -> None:
-    style, event, station, component = README_STYLE[name]
+    style, event, station, component = HEADER_STYLE[name]
     meta = read_record(record_path(name)).metadata
     assert (meta["header_style"], meta["event"], meta["station"], meta["component"]) == (
         style, event, station, component)
@@ -352,7 +352,7 @@ def test_kobe_first_30s_at_1khz(record_path) -> None:
     assert ref.n_samples == 33500
     assert_at_rest_and_consistent(ref)
     uncorrected = ref.accel_mps2 + ref.correction_mps2
-    # band-limited interpolation of the 50 Hz record: peak within 2 % of the README's 8.181
+    # band-limited interpolation of the 50 Hz record: peak within 2 % of the measured 8.181
     assert np.max(np.abs(ref.accel_mps2)) == pytest.approx(8.181, rel=0.02)
     assert np.max(np.abs(ref.disp_m)) < 0.5  # inside the simulated table's stroke
     # the correction: < 0.01 m/s^2 and, above 0.1 Hz, < 1e-6 of the record's band energy

@@ -31,7 +31,7 @@ def test_inspect_json(record_path) -> None:
         assert key in summary, key
     assert summary["format"] == "jma-csv" and summary["channel"] == "EW"
     assert summary["npts"] == 12000 and summary["dt_s"] == pytest.approx(0.01)
-    assert round(summary["pga_mps2"] / 0.01, 1) == 1003.1  # README: EW 1003.1 gal
+    assert round(summary["pga_mps2"] / 0.01, 1) == 1003.1  # the EW peak, 1003.1 gal
     assert summary["capability"]["fits"] is True
 
 

@@ -1,9 +1,9 @@
-"""Every shared record parses to the README's measured values; readers, detection, channels.
+"""Every shared record parses to its independently measured values; readers, detection,
+channels.
 
-Reference values: the record collection's README, beside the records in
-``$NSBC_RECORDS`` (summary table and per-file notes), measured
-there with independent throw-away scripts.  Each value is checked to the digit the README
-gives (``round(value, decimals) == expected``).
+Reference values: docs/RECORDS.md, "Facts the record tests check" (established
+independently of these readers).  Each value is checked to the digit given there
+(``round(value, decimals) == expected``).
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from nsbc_rt.records.detect import detect_format
 
 GAL = 0.01  # m/s^2
 
-# (file, channel, format, npts, dt [s], unit of the README's peak [m/s^2], peak, decimals,
-#  time of the peak [s] or None, decimals of the time)   -- the record collection's README
-README = [
+# (file, channel, format, npts, dt [s], unit of the measured peak [m/s^2], peak, decimals,
+#  time of the peak [s] or None, decimals of the time)   -- docs/RECORDS.md
+MEASURED = [
     ("kobe1995_jma_ns.AT2", None, "peer-at2", 7500, 0.020, GRAVITY_MPS2, -0.8342, 4, 8.52, 2),
     ("elcentro1940_ns_ngawest2.AT2", None, "peer-at2", 5372, 0.010, GRAVITY_MPS2, 0.2808, 4,
      2.18, 2),
@@ -49,8 +49,8 @@ def _units_for(name: str) -> str | None:
 
 
 @pytest.mark.parametrize(("name", "channel", "fmt", "npts", "dt", "unit", "peak", "decimals",
-                          "time", "time_decimals"), README,
-                         ids=[f"{row[0]}:{row[1]}" for row in README])
+                          "time", "time_decimals"), MEASURED,
+                         ids=[f"{row[0]}:{row[1]}" for row in MEASURED])
 def test_readme_values(record_path, name, channel, fmt, npts, dt, unit, peak, decimals, time,
                        time_decimals) -> None:
     record = read_record(record_path(name), channel=channel, units=_units_for(name))
@@ -58,7 +58,7 @@ def test_readme_values(record_path, name, channel, fmt, npts, dt, unit, peak, de
     assert record.npts == npts and record.metadata["npts"] == npts
     assert record.dt_s == pytest.approx(dt, rel=1e-12)
     value, at = record.peak()
-    # the README gives some peaks unsigned: compare the sign only where it gives one
+    # some peaks are given unsigned: compare the sign only where it gives one
     measured = value / unit if peak < 0 else abs(value) / unit
     assert round(measured, decimals) == pytest.approx(peak, abs=1e-9), (value, at)
     if time is not None:
@@ -66,7 +66,7 @@ def test_readme_values(record_path, name, channel, fmt, npts, dt, unit, peak, de
 
 
 def test_two_el_centro_parsers_agree(record_path) -> None:
-    # README: the Peknold AT2 and the 2-column .dat hold exactly the same 1559 values
+    # docs/RECORDS.md: the Peknold AT2 and the 2-column .dat hold exactly the same 1559 values
     peknold = read_record(record_path("elcentro1940_ns_peknold.AT2"))
     timeacc = read_record(record_path("elcentro1940_ns_timeacc.dat"), units="g")
     np.testing.assert_array_equal(peknold.accel_mps2, timeacc.accel_mps2)
@@ -74,11 +74,11 @@ def test_two_el_centro_parsers_agree(record_path) -> None:
 
 
 def test_header_peaks_agree(record_path) -> None:
-    # K-NET "Max. Acc. (gal) 2699.886" after mean removal (README)
+    # K-NET "Max. Acc. (gal) 2699.886" after mean removal (docs/RECORDS.md)
     knet = read_record(record_path("tohoku2011_knet_myg004.NS"))
     assert np.max(np.abs(knet.accel_mps2)) / GAL == pytest.approx(
         knet.metadata["max_acc_header_gal"], abs=5e-4)
-    assert -33000 < knet.metadata["offset_counts"] < -30000  # README: "about -31000"
+    assert -33000 < knet.metadata["offset_counts"] < -30000  # docs/RECORDS.md: near -31000
     assert knet.metadata["component"] == "NS" and knet.metadata["station"] == "MYG004"
     # CSMIP: each channel's "Peak acceleration" line (3 decimals) and its time
     for record in read_channels(record_path("ferndale2022_csmip_ce89486.v2")):
@@ -119,7 +119,7 @@ def test_channels_and_default(record_path) -> None:
 
 
 def test_detection_by_content(record_path, records_dir, tmp_path) -> None:
-    for row in README:
+    for row in MEASURED:
         path = record_path(row[0])
         assert detect_format(path.read_bytes()) == row[2], row[0]
         # any suffix: the content decides
@@ -185,9 +185,9 @@ def test_text_errors(tmp_path, text, kwargs, line, message) -> None:
     assert info.value.file == str(path) and info.value.line == line
 
 
-@pytest.mark.parametrize("name", sorted({row[0] for row in README}))
+@pytest.mark.parametrize("name", sorted({row[0] for row in MEASURED}))
 def test_line_endings_do_not_matter(record_path, tmp_path, name) -> None:
-    # JMA's own downloads are often CRLF, the shared copies LF (README); CSMIP is CRLF
+    # JMA's own downloads are often CRLF, the shared copies LF (docs/RECORDS.md); CSMIP is CRLF
     data = record_path(name).read_bytes()
     lf = data.replace(b"\r\n", b"\n")
     expected = [r.accel_mps2 for r in read_channels(record_path(name), units=_units_for(name))]

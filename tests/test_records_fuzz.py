@@ -23,7 +23,7 @@ from nsbc_rt.records.detect import detect_format
 
 SOURCE = "fuzzed.rec"
 FORMATS = record_formats()
-# one shared file per format, the seed of the mutation tests (the record collection's README)
+# one shared file per format, the seed of the mutation tests (docs/RECORDS.md lists them)
 SEEDS = {
     "peer-at2": "elcentro1940_ns_peknold.AT2",
     "knet": "tohoku2011_knet_myg004.NS",

@@ -2,7 +2,7 @@
 
 References: the issue's acceptance numbers (resampling keeps S_f > 99.9 %, every shared
 record's displacement ends within 1 mm of zero), scipy (Butterworth responses), closed
-forms (SDOF resonance), and the record collection's README (D5-95 of Kobe, El Centro, Taft).
+forms (SDOF resonance), and docs/RECORDS.md (D5-95 of Kobe, El Centro, Taft).
 """
 
 from __future__ import annotations
@@ -138,11 +138,11 @@ def test_reference_config_keys(tmp_path) -> None:
 
 # --------------------------------------------------------------------------- intensity
 @pytest.mark.parametrize(("name", "d595", "t5", "t95"), [
-    ("kobe1995_jma_ns.AT2", 8.4, 7.5, 15.9),           # README: 8.4 s (7.5-15.9 s)
-    ("elcentro1940_ns_peknold.AT2", 23.8, None, None),  # README: 23.8 s
-    ("taft1952_021.AT2", 30.3, None, None),             # README: 30.3 s
+    ("kobe1995_jma_ns.AT2", 8.4, 7.5, 15.9),           # docs/RECORDS.md: 8.4 s (7.5-15.9 s)
+    ("elcentro1940_ns_peknold.AT2", 23.8, None, None),  # docs/RECORDS.md: 23.8 s
+    ("taft1952_021.AT2", 30.3, None, None),             # docs/RECORDS.md: 30.3 s
 ])
-def test_significant_duration_matches_readme(record_path, name, d595, t5, t95) -> None:
+def test_significant_duration_matches_the_measured_values(record_path, name, d595, t5, t95) -> None:
     record = read_record(record_path(name))
     duration, start, end = significant_duration(record.accel_mps2, record.dt_s)
     assert round(duration, 1) == pytest.approx(d595)

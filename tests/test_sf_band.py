@@ -142,7 +142,7 @@ def test_the_default_band_is_written_once_in_the_code() -> None:
         for path in sorted(folder.rglob("*.py")):
             rel = path.relative_to(ROOT).as_posix()
             hits += [f"{rel}:{line}" for line, cls in _band_literals(path)
-                     if not (rel == "nsbc_rt/config/__init__.py" and cls == "MetricsConfig")]
+                     if not (rel == "nsbc_rt/config/loader.py" and cls == "MetricsConfig")]
     assert not hits, ("the S_f band is written outside MetricsConfig (use "
                       f"MetricsConfig().band_hz or the config's [metrics] band_hz): {hits}")
 

@@ -108,8 +108,8 @@ def open_bus(config: CanSettings) -> pycan.BusABC:
     try:
         return pycan.Bus(**config.bus_kwargs())
     except Exception as exc:  # CanError, OSError, ImportError of a vendor library...
-        raise DriverError(f"cannot open the CAN bus (interface {config.interface!r}, "
-                          f"channel {config.channel!r}): {exc}") from exc
+        raise DriverError(f"cannot open the CAN bus ({config.bus_description()}): "
+                          f"{exc}") from exc
 
 
 class CanDriver(Driver):

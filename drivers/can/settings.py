@@ -3,26 +3,41 @@
 :func:`parse_settings` is the backend's settings parser for
 :func:`nsbc_rt.hardware.registry.parse_settings`: the config loader hands it the
 ``[driver.can]`` table of every config that has one, whichever backend the
-daemon drives, so that a misspelt key is an error either way.  A light module:
-no python-can, no cantools; imported by the config loader.  Not real-time:
-validated once into a frozen dataclass.
+daemon drives, so that a misspelt key is an error either way.  A light module,
+imported by the config loader: no cantools, and python-can only when the table
+leaves out ``interface`` or ``channel``.  Not real-time: validated once into a
+frozen dataclass.
+
+``interface`` and ``channel`` follow python-can's own configuration, as
+``can.Bus()`` does: a key the table leaves out comes from
+:func:`can.util.load_config` (``can.rc``, ``$CAN_INTERFACE``/``$CAN_CHANNEL``/
+``$CAN_CONFIG``, then ``~/can.conf``, ``/etc/can.conf``, ``~/.can``,
+``~/.canrc``; ``can.ini`` on Windows), given the keys the table sets, so a key
+in the table always wins.  When neither the table nor python-can's
+configuration names an interface, python-can's configuration is not used and
+the defaults (``nsbc_ipc`` on ``/tmp/nsbc-can0``) apply; a channel nobody sets
+is the default one.  See docs/CAN.md.
 """
 
 from __future__ import annotations
 
+import configparser
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 from nsbc_rt.config.section import Section
 
-__all__ = ["BRIDGE_MODES", "DRIVE_WAIT_PERIODS", "CanSettings", "parse_can", "parse_settings"]
+__all__ = ["BRIDGE_MODES", "DRIVE_WAIT_PERIODS", "PYTHON_CAN_KEYS", "CanSettings", "parse_can",
+           "parse_settings", "python_can_config"]
 
 
 #: how the CAN driver bridges a short gap in the sensor frames
 BRIDGE_MODES = ("hold", "extrapolate")
 #: ``[driver.can] gateway_drive_wait_s`` by default: this fraction of a sample period [-]
 DRIVE_WAIT_PERIODS = 0.5
+#: the ``[driver.can]`` keys that python-can's own configuration supplies when absent
+PYTHON_CAN_KEYS = ("interface", "channel")
 
 
 @dataclass(frozen=True)
@@ -35,7 +50,16 @@ class CanSettings:
         python-can bus settings (``can.Bus(interface=..., channel=..., bitrate=...,
         fd=...)``); any python-can interface: ``socketcan``, ``pcan``, ``kvaser``,
         ``vector``, ``virtual``, or ``nsbc_ipc`` (the cross-process bus of
-        :mod:`nsbc_rt.drivers.canbus`, channel = the broker's socket path).
+        :mod:`nsbc_rt.drivers.canbus`, channel = the broker's socket path).  A
+        channel from python-can's configuration keeps python-can's type (``0``
+        is an int, as ``can.Bus`` gets it).
+    config_context
+        python-can's configuration context (``can.Bus(config_context=...)``: the
+        section of its file, the suffix of its environment variables); empty:
+        its ``[default]`` section.
+    from_python_can
+        The keys of :data:`PYTHON_CAN_KEYS` that came from python-can's
+        configuration, not from ``[driver.can]`` nor the defaults.
     bus_options
         Further keyword options for ``can.Bus`` (``[driver.can.bus_options]``).
     dbc
@@ -67,7 +91,7 @@ class CanSettings:
     """
 
     interface: str = "nsbc_ipc"
-    channel: str = "/tmp/nsbc-can0"
+    channel: str | int = "/tmp/nsbc-can0"
     bitrate: int = 1_000_000
     fd: bool = False
     bus_options: dict[str, Any] = field(default_factory=dict)
@@ -80,6 +104,8 @@ class CanSettings:
     gateway_watchdog_s: float = 0.05
     gateway_ramp_mps: float = 0.1
     gateway_drive_wait_s: float = DRIVE_WAIT_PERIODS / 1000.0
+    config_context: str = ""
+    from_python_can: tuple[str, ...] = ()
 
     def bus_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``can.Bus`` for these settings."""
@@ -87,7 +113,54 @@ class CanSettings:
         kwargs.update(interface=self.interface, channel=self.channel, bitrate=self.bitrate)
         if self.fd:
             kwargs["fd"] = True
+        if self.config_context:
+            kwargs["config_context"] = self.config_context
         return kwargs
+
+    def bus_description(self) -> str:
+        """``interface 'x', channel 'y'``, and which of them python-can's configuration gave."""
+        text = f"interface {self.interface!r}, channel {self.channel!r}"
+        if self.from_python_can:
+            text += f" ({' and '.join(self.from_python_can)} from python-can's configuration)"
+        return text
+
+
+def python_can_config(given: Mapping[str, Any], context: str = "") -> dict[str, Any] | None:
+    """What python-can's own configuration makes of the bus keys ``given``.
+
+    Parameters
+    ----------
+    given
+        The :data:`PYTHON_CAN_KEYS` that ``[driver.can]`` sets; they win.
+    context
+        python-can's configuration context ("": its default).
+
+    Returns
+    -------
+    dict or None
+        :func:`can.util.load_config` of ``given`` (its ``interface`` and
+        ``channel``, ``None`` where nothing sets one); None when ``given`` has no
+        interface and python-can's configuration names none either (``can.rc``,
+        its environment variables and files, in ``context`` or the default).
+
+    Raises
+    ------
+    can.exceptions.CanInterfaceNotImplementedError
+        The interface is not a python-can interface.
+    ValueError, configparser.Error
+        python-can's configuration cannot be read (``$CAN_CONFIG`` not JSON,
+        a malformed file, an impossible value).
+    """
+    import can
+    from can.util import load_config, load_environment_config, load_file_config
+
+    if "interface" not in given:
+        sources = [can.rc, load_environment_config(), load_file_config()]
+        if context:
+            sources += [load_environment_config(context), load_file_config(section=context)]
+        if not any(source.get("interface") or source.get("bustype") for source in sources):
+            return None
+    return load_config(config=dict(given), context=context or None)
 
 
 def parse_can(section: Section, sample_rate_hz: float) -> CanSettings:
@@ -111,9 +184,15 @@ def parse_can(section: Section, sample_rate_hz: float) -> CanSettings:
         raise section.error("bus_options", "must be a table of can.Bus keyword options")
     period = 1.0 / sample_rate_hz
     d = CanSettings()
+    context = section.string("config_context", d.config_context)
+    given = {key: section.string(key) for key in PYTHON_CAN_KEYS if key in section.data}
+    for key, value in given.items():
+        if not value:
+            raise section.error(key, "must not be empty")
+    bus, from_python_can = _bus_keys(section, given, context)
     can = CanSettings(
-        interface=section.string("interface", d.interface),
-        channel=section.string("channel", d.channel),
+        interface=bus.get("interface", d.interface),
+        channel=bus.get("channel", d.channel),
         bitrate=section.integer("bitrate", d.bitrate, minimum=10_000),
         fd=section.boolean("fd", d.fd),
         bus_options=dict(options),
@@ -136,12 +215,49 @@ def parse_can(section: Section, sample_rate_hz: float) -> CanSettings:
                                             DRIVE_WAIT_PERIODS * period,
                                             check=lambda v: 0 <= v <= 1.0,
                                             what="between 0 and 1 s"),
+        config_context=context,
+        from_python_can=from_python_can,
     )
-    if not can.interface or not can.channel:
-        raise section.error("interface" if not can.interface else "channel",
-                            "must not be empty")
     section.finish()
     return can
+
+
+def _bus_keys(section: Section, given: dict[str, str], context: str
+              ) -> tuple[dict[str, Any], tuple[str, ...]]:
+    """``interface`` and ``channel``: the table's, else python-can's configuration's.
+
+    Returns the keys found (the defaults fill the others) and those that came
+    from python-can's configuration.  An interface python-can does not know, or
+    a configuration it cannot read, is a ConfigError naming the key and the file.
+    """
+    if len(given) == len(PYTHON_CAN_KEYS):
+        return given, ()
+    missing = next(key for key in PYTHON_CAN_KEYS if key not in given)
+    where = "python-can's configuration" + (f" (context {context!r})" if context else "")
+    import can
+    from can.exceptions import CanInterfaceNotImplementedError
+
+    try:
+        found = python_can_config(given, context)
+    except CanInterfaceNotImplementedError as exc:
+        known = ", ".join(sorted(can.VALID_INTERFACES))
+        if "interface" in given:
+            raise section.error("interface", f"names no python-can interface: "
+                                             f"{given['interface']!r} (known: {known})") from exc
+        raise section.error("interface", f"is not set, and {where} names no python-can "
+                                         f"interface: {exc} (known: {known})") from exc
+    except (ValueError, TypeError, configparser.Error) as exc:
+        raise section.error(missing, f"is not set, and {where} cannot be read: "
+                                     f"{str(exc).splitlines()[0]}") from exc
+    if found is None:
+        return given, ()
+    bus = dict(given)
+    taken = []
+    for key in PYTHON_CAN_KEYS:
+        if key not in given and found.get(key) not in (None, ""):
+            bus[key] = found[key]
+            taken.append(key)
+    return bus, tuple(taken)
 
 
 def parse_settings(table: Mapping[str, Any], context: Any) -> CanSettings:

@@ -40,13 +40,16 @@ def _seconds(text: str) -> float:
     return value
 
 
-def add_parser(sub, default_config: str) -> argparse.ArgumentParser:
-    """Register ``estop`` on the CLI's subparsers."""
+def add_parser(sub, default_config: str | None,
+               config_help: str = "TOML config file (only its [daemon] table is read)"
+               ) -> argparse.ArgumentParser:
+    """Register ``estop`` on the CLI's subparsers (``default_config`` None: the CLI's search)."""
     text = "abort through the rig's control block, bypassing the daemon (on the rig PC)"
-    cmd = sub.add_parser("estop", help=text, description=text + ": for when the daemon's "
-                         "command path is stuck; exits 0 only if the hard loop served it")
-    cmd.add_argument("--config", default=default_config,
-                     help="TOML config file (only its [daemon] table is read)")
+    cmd = sub.add_parser("estop", help=text, description=(
+        "Abort through the rig's control block in shared memory, bypassing the daemon "
+        "and Zenoh: for when the daemon's command path is stuck. Run it on the rig PC as "
+        "the service user or root; it exits 0 only if the hard loop served the abort."))
+    cmd.add_argument("--config", default=default_config, help=config_help)
     cmd.add_argument("--timeout", type=_seconds, default=DEFAULT_TIMEOUT_S, metavar="S",
                      help="how long to wait for the hard loop to serve the abort [s] "
                           f"(default {DEFAULT_TIMEOUT_S:g})")
@@ -112,8 +115,8 @@ def estop(path: str | Path, timeout_s: float = DEFAULT_TIMEOUT_S, rig: str = ""
 
 def run(args: argparse.Namespace) -> int:
     """``nsbc-rt estop``: abort the rig of ``args.config`` through its control block."""
+    from nsbc_rt.config.daemon import read_daemon_config
     from nsbc_rt.rt.halt import control_block_path
-    from nsbc_rt.service.client import read_daemon_config
 
     daemon = read_daemon_config(args.config)
     path = control_block_path(daemon.shm_dir, daemon.rig)

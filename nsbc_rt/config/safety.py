@@ -49,6 +49,13 @@ class SupervisorLimits:
     max_late_periods
         A wake-up more than this many periods late is a ``STALL`` fault at once
         [-]; the missed samples are skipped, never run back to back.
+    settle_velocity_mps, settle_hold_s, settle_timeout_s
+        The end of a run: after the ramp rests the drive at zero the run goes on
+        (still RAMP_DOWN, drive 0) until the table's speed, from its measured
+        displacement over 50 ms (:mod:`nsbc_rt.rt.settle`), has stayed at or below
+        ``settle_velocity_mps`` [m/s] for ``settle_hold_s`` [s], or for at most
+        ``settle_timeout_s`` [s] (then the run ends with ``settled`` false in its
+        ``run_end`` event and a ``not_settled`` event).
     on_log_fault
         What a run does when its log cannot be written (disk full, I/O error):
         ``"stop"`` ramps down at once (``LOG_FAULT``), ``"continue"`` plays on
@@ -90,6 +97,9 @@ class SupervisorLimits:
     abort_velocity_mps: float = 1.0
     abort_accel_mps2: float = 200.0
     max_late_periods: int = 5
+    settle_velocity_mps: float = 0.005
+    settle_hold_s: float = 0.2
+    settle_timeout_s: float = 10.0
     on_log_fault: str = "stop"
     divergence_enabled: bool = True
     divergence_window_s: float = 0.1
@@ -125,6 +135,9 @@ UPPER_BOUNDS: dict[str, tuple[float, str]] = {
     "abort_velocity_mps": (10.0, "m/s"),
     "abort_accel_mps2": (10_000.0, "m/s^2"),
     "max_late_periods": (50_000, "periods"),
+    "settle_velocity_mps": (1.0, "m/s"),
+    "settle_hold_s": (10.0, "s"),
+    "settle_timeout_s": (600.0, "s"),
     "divergence_window_s": (10.0, "s"),
     "divergence_release_s": (600.0, "s"),
     "divergence_floor_mps2": (10_000.0, "m/s^2"),
@@ -169,8 +182,8 @@ def limits_from_mapping(data: Mapping, file: str, key: str = "safety", *,
         Naming ``key.NAME`` and the file: an unknown key, a value of the wrong
         type, a limit that is not positive and finite, a value beyond its
         plausibility bound (:data:`UPPER_BOUNDS`, :data:`SECONDS_BOUNDS`), an
-        integer below 1, a growth factor <= 1, or a ramp bound above its drive
-        limit.
+        integer below 1, a growth factor <= 1, a ramp bound above its drive
+        limit, or a settle hold not shorter than the settle timeout.
     """
     if not isinstance(data, Mapping):
         raise ConfigError("must be a table", file=file, key=key)
@@ -232,4 +245,8 @@ def limits_from_mapping(data: Mapping, file: str, key: str = "safety", *,
         if values[abort] < values[ramp]:
             raise error(abort, f"must be >= {ramp} ({values[ramp]}): an abort stops at least "
                                f"as fast as a stop, not {values[abort]!r}")
+    if values["settle_hold_s"] >= values["settle_timeout_s"]:
+        raise error("settle_hold_s", f"must be < settle_timeout_s "
+                                     f"({values['settle_timeout_s']!r}), not "
+                                     f"{values['settle_hold_s']!r}")
     return SupervisorLimits(**values)

@@ -1,6 +1,7 @@
-"""``[realtime]`` and ``[daemon]``: the hard loop's real-time switches and the service settings.
+"""``[realtime]``: the hard loop's real-time switches.
 
-Not real-time: validated once into frozen dataclasses.
+Not real-time: validated once into a frozen dataclass.  The service's own settings,
+``[daemon]``, are :mod:`nsbc_rt.config.daemon`'s.
 """
 
 from __future__ import annotations
@@ -13,8 +14,6 @@ from nsbc_rt.config.section import Section
 MAX_CPU = 4095
 #: the largest timer slack, spin and pre-warm time of the hard loop [ns] (1 ms)
 MAX_REALTIME_NS = 1_000_000
-#: the longest rig name [characters] (it names key expressions and shared-memory files)
-MAX_RIG_CHARS = 64
 
 
 @dataclass(frozen=True)
@@ -51,55 +50,6 @@ class RealtimeConfig:
     compiled_cycle: bool = True
 
 
-@dataclass(frozen=True)
-class DaemonConfig:
-    """The daemon's service settings (``[daemon]``).
-
-    Attributes
-    ----------
-    rig
-        Rig name in key expressions ``nsbc/<rig>/...`` and shared-memory names.
-    zenoh
-        Zenoh config: a JSON5 file path, or empty for the loopback default
-        ``tcp/127.0.0.1:<port>`` with multicast scouting off.
-    port
-        TCP port of the loopback default [-].
-    allow_remote
-        Allow a Zenoh config that listens beyond 127.0.0.1 (an explicit choice).
-    run_dir
-        Where plans, manifests and MCAP logs of runs go.
-    ring_seconds
-        Samples the shared ring holds [s] (several seconds: a restarted logger
-        continues from where the last one stopped).
-    shm_dir
-        Directory of the shared-memory files.
-    max_load_bytes
-        Largest ``load`` payload the daemon reads [bytes] (1 MiB to 1 GiB; the
-        default, 64 MiB, holds an uncompressed 15-minute reference at 3.1 kHz).
-    max_reference_s
-        Longest reference a ``load`` may carry [s] (1 to 3600): the samples of
-        each array, and so the inflated size of each archive member, are at
-        most this x the loop rate.
-    keep_runs
-        Most runs whose files (plan, manifest, MCAP parts) ``run_dir`` keeps; the logger
-        prunes the oldest beyond it after each run, never the newest or current one [-].
-    keep_bytes
-        Most bytes of run files ``run_dir`` keeps, pruned the same way [bytes].
-    """
-
-    rig: str = "rig1"
-    zenoh: str = ""
-    port: int = 7447
-    allow_remote: bool = False
-    run_dir: str = "runs"
-    ring_seconds: float = 10.0
-    shm_dir: str = "/dev/shm"
-    max_load_bytes: int = 64 * 1024 * 1024
-    max_reference_s: float = 900.0
-    keep_runs: int = 50
-    keep_bytes: int = 2 * 1024 ** 3
-
-
 def parse_realtime(rt: Section) -> RealtimeConfig:
     """Validate ``[realtime]`` (defaults: :class:`RealtimeConfig`'s)."""
     d = RealtimeConfig()
@@ -123,31 +73,3 @@ def parse_realtime(rt: Section) -> RealtimeConfig:
         raise rt.error("sched_fifo_priority", "must be 0 (off) or 1-99")
     rt.finish()
     return realtime
-
-
-def parse_daemon(dm: Section) -> DaemonConfig:
-    """Validate ``[daemon]`` (defaults: :class:`DaemonConfig`'s)."""
-    d = DaemonConfig()
-    rig = dm.string("rig", d.rig, max_length=MAX_RIG_CHARS)
-    if not rig or not all(c.isalnum() or c in "-_" for c in rig):
-        raise dm.error("rig", f"must be letters, digits, '-' or '_', not {rig!r}")
-    daemon = DaemonConfig(
-        rig=rig,
-        zenoh=dm.string("zenoh", d.zenoh),
-        port=dm.integer("port", d.port, minimum=1),
-        allow_remote=dm.boolean("allow_remote", d.allow_remote),
-        run_dir=dm.string("run_dir", d.run_dir),
-        ring_seconds=dm.number("ring_seconds", d.ring_seconds, check=lambda v: 1 <= v <= 600,
-                               what="between 1 and 600 s"),
-        shm_dir=dm.string("shm_dir", d.shm_dir),
-        max_load_bytes=dm.integer("max_load_bytes", d.max_load_bytes, minimum=1 << 20,
-                                  maximum=1 << 30),
-        max_reference_s=dm.number("max_reference_s", d.max_reference_s,
-                                  check=lambda v: 1 <= v <= 3600, what="between 1 and 3600 s"),
-        keep_runs=dm.integer("keep_runs", d.keep_runs, minimum=1),
-        keep_bytes=dm.integer("keep_bytes", d.keep_bytes, minimum=1),
-    )
-    if daemon.port > 65535:
-        raise dm.error("port", "must be <= 65535")
-    dm.finish()
-    return daemon

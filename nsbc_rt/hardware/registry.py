@@ -23,12 +23,13 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from importlib import metadata
 from typing import TYPE_CHECKING, Any
 
 from nsbc_rt.errors import ConfigError, DriverError
 
 if TYPE_CHECKING:  # the ABC (and numpy) is imported when a backend is, not to parse a config
+    from importlib.metadata import EntryPoint
+
     from nsbc_rt.hardware.driver import Driver
 
 #: entry point group that lists driver backends (``name = "module:Class"``)
@@ -122,7 +123,11 @@ def register_backend(name: str, target: type[Driver] | str,
     _registered[name] = target
 
 
-def _entry_points(group: str) -> dict[str, metadata.EntryPoint]:
+def _entry_points(group: str) -> dict[str, EntryPoint]:
+    # importlib.metadata costs ~25-40 ms to import: only when a backend is looked up, not
+    # on every import of the config package (the client commands' start-up)
+    from importlib import metadata
+
     return {ep.name: ep for ep in metadata.entry_points(group=group)}
 
 

@@ -195,7 +195,7 @@ def _format_for(path: Path, data: bytes, format: str | None) -> RecordFormat:
             return fmt
     raise RecordError(
         f"cannot tell the record format from the content or the suffix {path.suffix!r}; "
-        f"pass format= (--format) one of: {', '.join(_FORMATS)}", file=str(path), line=1)
+        f"name the format (--format): one of {', '.join(_FORMATS)}", file=str(path), line=1)
 
 
 def read_channels(path: str | Path, format: str | None = None, *, units: str | None = None,

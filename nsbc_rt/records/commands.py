@@ -177,7 +177,11 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     records = read_channels(args.file, args.format, units=args.units, dt_s=args.dt)
     chosen = records if args.all_channels else [select_channel(records, args.channel,
                                                                args.file)]
-    summaries = [inspect_record(r, config, args.scale) for r in chosen]
+    source = None
+    if args.window is not None:
+        start, end = args.window
+        source = f"--window {start:g},{'' if end is None else f'{end:g}'}"
+    summaries = [inspect_record(r, config, args.scale, window_source=source) for r in chosen]
     if args.plot:
         for record, summary in zip(chosen, summaries, strict=True):
             path = args.plot

@@ -18,7 +18,7 @@ Layout (the shared ``anchorage2018_cosmos_akbmr_ud.V2c``)::
 Header values used (COSMOS v01.20, 1-based): real #62 = sampling interval
 [ms] (the step), real #64/#65 = peak value and its time; the data line's
 ``approx <T> secs`` cross-checks it (the shared file's real #34, 0.02, is known
-to be inconsistent, as the record collection's README says; the step used and
+to be inconsistent (docs/RECORDS.md); the step used and
 the check are kept in metadata).  Units come from the data line's ``units=``.
 Values are cut by column using the data line's Fortran format.
 """

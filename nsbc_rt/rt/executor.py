@@ -17,7 +17,8 @@ Per sample, in every state::
     (on_command), then a log fault and a stall are handled here
     RUNNING:    drive, flags = controller step + supervisor     (rt/cycle.py)
                 a fault or the reference's end starts the ramp
-    RAMP_DOWN:  drive = ramp step; the supervisor checks sensors and timing
+    RAMP_DOWN:  drive = ramp step; the supervisor checks sensors and timing;
+                once the drive rests, the run ends when the table does (rt/settle.py)
     otherwise:  drive = 0
     driver.write(drive)
     push the row into the sample ring, update the status record (rt/cycle.py)
@@ -65,6 +66,7 @@ from nsbc_rt.rt.failsafe import BringToRest
 from nsbc_rt.rt.loop import Pacer
 from nsbc_rt.rt.ramp import RampDown
 from nsbc_rt.rt.ring import FIELD_INDEX, N_FIELDS, SampleRing
+from nsbc_rt.rt.settle import SettleWatch
 from nsbc_rt.rt.states import Command, State, next_state
 from nsbc_rt.rt.supervisor import Supervisor
 
@@ -170,6 +172,7 @@ class Executor(BringToRest):
         self.pacer = Pacer(self.period_ns, spin_ns)
         self.supervisor = Supervisor(safety, self.fs, kernel=kernel)
         self.ramp = RampDown(safety, self.fs)
+        self.settle = SettleWatch(safety, self.fs)  # the run ends with the table at rest
         #: a wake-up later than this is a stall [ns] (``[safety] max_late_periods``)
         self.max_late_ns = int(safety.max_late_periods) * self.period_ns
         self.on_log_fault = str(safety.on_log_fault)
@@ -436,7 +439,9 @@ class Executor(BringToRest):
             row[_F["reference_disp"]] = 0.0
             row[_F["u_r"]] = row[_F["u_sigma"]] = row[_F["u_e"]] = 0.0
             row[_F["fault_flags"]] = flags
-            if self.ramp.done:
+            if not self.ramp.done:
+                self.settle.reset()
+            elif self.settle.update(table_disp):  # the drive rests: wait for the table
                 self._end_run()
         else:
             row[_F["fault_flags"]] = 0.0

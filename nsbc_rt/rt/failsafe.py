@@ -157,7 +157,15 @@ class BringToRest:
             self.emit("log_fault", **info)
 
     def _end_run(self) -> None:
-        """The ramp rests at zero: IDLE or FAULT, the run's end, the driver deactivated."""
+        """The drive and the table rest: IDLE or FAULT, the run's end, the driver deactivated.
+
+        A table that did not settle within ``[safety] settle_timeout_s``
+        (:class:`~nsbc_rt.rt.settle.SettleWatch`) is a ``not_settled`` event, and
+        ``settled`` false in ``run_end``; the drive is zero either way.
+        """
+        settle = self.settle.summary()
+        if not settle["settled"]:
+            self.emit("not_settled", **settle, settle_velocity_mps=self.settle.speed_limit_mps)
         final = State.FAULT if self.fault_flags else State.IDLE
         self._set_state(final)  # before run_end, so the run's log holds its final state
         # this cycle's row (the ramp's last, at zero) is the run's last one
@@ -165,5 +173,5 @@ class BringToRest:
                   reference_samples=self.n_reference, completed=self.k >= self.n_reference,
                   faults=describe_flags(self.fault_flags), final_state=final.name,
                   overruns=self.pacer.overruns, missed_deadlines=self.pacer.missed,
-                  driver=self.driver.statistics(), **self.run_info)
+                  driver=self.driver.statistics(), **settle, **self.run_info)
         self.driver.deactivate()

@@ -23,24 +23,28 @@ from nsbc_rt.rt.controller import NsbcController
 from nsbc_rt.rt.executor import Executor, Pacing
 from nsbc_rt.rt.ramp import RampDown
 from nsbc_rt.rt.ring import SAMPLE_FIELDS, SampleRing
+from nsbc_rt.rt.settle import SettleWatch
 from nsbc_rt.rt.states import State
 
 #: an offline run keeps at most this much ramp-down after its reference [s]
 MAX_RAMP_S = 600.0
 
 
-def ramp_samples_bound(safety: Any, sample_rate_hz: float) -> int:
-    """Most samples a ramp-down can take from anywhere the supervisor lets the drive be.
+def end_samples_bound(safety: Any, sample_rate_hz: float) -> int:
+    """Most samples the end of a run can take: the ramp-down, then the settle watch.
 
-    From the stroke limit at the drive velocity limit, in either direction, with
-    the ramp's bounds (the discrete ramp lands within a few samples of the
-    continuous time-optimal one, tests/test_ramp.py), and at most
-    :data:`MAX_RAMP_S`; sizes an offline run's ring.
+    The ramp from the stroke limit at the drive velocity limit, in either
+    direction, with the ramp's bounds (the discrete ramp lands within a few
+    samples of the continuous time-optimal one, tests/test_ramp.py), at most
+    :data:`MAX_RAMP_S`; then the table's settling, at most ``[safety]
+    settle_timeout_s`` (:class:`~nsbc_rt.rt.settle.SettleWatch`).  Sizes an
+    offline run's ring.
     """
     ramp = RampDown(safety, sample_rate_hz)
     stroke, velocity = float(safety.drive_stroke_m), float(safety.drive_velocity_mps)
     longest = min(MAX_RAMP_S, max(ramp.duration_s(stroke, v) for v in (velocity, -velocity)))
-    return int(math.ceil(longest * sample_rate_hz * 1.05)) + 16
+    settle = SettleWatch(safety, sample_rate_hz).timeout
+    return int(math.ceil(longest * sample_rate_hz * 1.05)) + 16 + settle
 
 
 def play(executor: Executor, controller: NsbcController, reference: np.ndarray,
@@ -136,7 +140,7 @@ def run_offline(config: Any, controller: NsbcController, reference: np.ndarray, 
     """
     fs = float(config.sample_rate_hz)
     n = int(reference.shape[1])
-    capacity = n + ramp_samples_bound(config.safety, fs) + 2
+    capacity = n + end_samples_bound(config.safety, fs) + 2
     options = dict(driver_options or {})
     if backend == "sim":
         options.setdefault("record_samples", capacity)
@@ -151,8 +155,9 @@ def run_offline(config: Any, controller: NsbcController, reference: np.ndarray, 
         play(executor, controller, reference)
         count = ring.write_count
         if count > capacity:
-            raise RuntimeError(f"the run's ramp-down took longer than the {MAX_RAMP_S:g} s "
-                               f"an offline run keeps ({count} rows)")
+            raise RuntimeError(f"the run's end took longer than the ramp ({MAX_RAMP_S:g} s at "
+                               f"most) and the settle timeout an offline run keeps "
+                               f"({count} rows)")
         table = ring.rows[:count]
         rows = {name: table[:, i].copy() for i, name in enumerate(SAMPLE_FIELDS)}
         recording = getattr(driver, "recording", None)

@@ -5,22 +5,25 @@ off, see :mod:`nsbc_rt.service.zenoh_config`); clients connect there and send
 queries to ``nsbc/<rig>/cmd/<name>``.  Every reply is a JSON object with
 ``ok`` and, on refusal, ``error``.  Nothing here runs in the real-time loop.
 
-A client needs only the config's ``[daemon]`` table (:func:`read_daemon_config`),
-and this module imports no numpy: ``nsbc-rt status``, ``stop``, ``abort`` ... start
-in a fraction of a second.
+A client needs only the config's ``[daemon]`` table
+(:func:`~nsbc_rt.config.daemon.read_daemon_config`, re-exported here), and this
+module imports no numpy: ``nsbc-rt status``, ``stop``, ``abort`` ... start in a
+fraction of a second.
 """
 
 from __future__ import annotations
 
 import json
 import time
-import tomllib
 from pathlib import Path
 
-from nsbc_rt.config.section import Section
-from nsbc_rt.config.service import DaemonConfig, parse_daemon
-from nsbc_rt.errors import ConfigError, NsbcError
-from nsbc_rt.service.zenoh_session import close_session
+from nsbc_rt.config.daemon import DaemonConfig, read_daemon_config
+from nsbc_rt.errors import NsbcError
+from nsbc_rt.service.zenoh_session import close_session, plain_error
+
+__all__ = ["CommandRefusedError", "DaemonClient", "DaemonFailedError",
+           "DaemonUnreachableError", "client_session", "daemon_session",
+           "read_daemon_config"]
 
 
 class DaemonUnreachableError(NsbcError, ConnectionError):
@@ -33,27 +36,8 @@ class CommandRefusedError(NsbcError, RuntimeError):
     exit_code = 2
 
 
-def read_daemon_config(path: str | Path) -> DaemonConfig:
-    """The ``[daemon]`` table of config file ``path``, validated (defaults: DaemonConfig's).
-
-    Only that table is read and checked (by the loader's own
-    :func:`~nsbc_rt.config.service.parse_daemon`): a client needs the daemon's
-    address and rig name, and a ``stop`` or ``abort`` must not be refused for a
-    mistake elsewhere in a file the running daemon read long ago.
-
-    Raises
-    ------
-    ConfigError
-        If the file is missing, is not TOML, or its ``[daemon]`` table is invalid.
-    """
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"cannot read config: {exc.strerror}", file=str(path)) from exc
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"not valid TOML: {exc}", file=str(path)) from exc
-    return parse_daemon(Section(data.get("daemon", {}), "daemon", str(path)))
+class DaemonFailedError(NsbcError, RuntimeError):
+    """The daemon failed while carrying out a command (a bug; its log has the details)."""
 
 
 def daemon_session(daemon: DaemonConfig):
@@ -85,11 +69,25 @@ class DaemonClient:
     ----------
     daemon
         The ``[daemon]`` section of the config the daemon runs with.
+    wait_s
+        Keep trying to reach the daemon for up to this long [s] (0: once).
+    config_file
+        The file ``daemon`` was read from, named in the error messages.
+
+    Raises
+    ------
+    DaemonUnreachableError
+        If no session to the daemon's endpoint opens (and, with ``wait_s`` > 0,
+        no daemon answers ``status``) within ``wait_s``.
     """
 
-    def __init__(self, daemon: DaemonConfig, wait_s: float = 0.0):
+    def __init__(self, daemon: DaemonConfig, wait_s: float = 0.0,
+                 config_file: str | Path | None = None):
         self.daemon = daemon
         self.session = None
+        self.where = (f"the endpoints of zenoh config {daemon.zenoh}" if daemon.zenoh
+                      else f"tcp/127.0.0.1:{daemon.port}")
+        self.config_text = f" (config {config_file})" if config_file else ""
         deadline = time.monotonic() + wait_s
         while True:  # with wait_s > 0: until the daemon answers a status query
             try:
@@ -102,9 +100,14 @@ class DaemonClient:
                 if time.monotonic() > deadline:
                     if isinstance(exc, NsbcError):
                         raise
+                    reason = plain_error(exc)
+                    if reason.startswith("Unable to connect"):
+                        reason = "nothing accepts connections there"
                     raise DaemonUnreachableError(
-                        f"cannot reach the nsbc-rt daemon of rig {daemon.rig!r} on port "
-                        f"{daemon.port}: {exc}") from exc
+                        f"cannot reach the nsbc-rt daemon of rig {daemon.rig!r} at "
+                        f"{self.where}{self.config_text}: {reason}; is `nsbc-rt daemon` "
+                        "running with this config? (--wait S waits for it to come up)"
+                    ) from exc
                 time.sleep(0.5)
 
     def request(self, name: str, payload: bytes = b"", timeout_s: float = 30.0) -> dict:
@@ -116,20 +119,35 @@ class DaemonClient:
             If no daemon replied within ``timeout_s``.
         CommandRefusedError
             If the daemon refused the command.
+        DaemonFailedError
+            If the daemon failed while carrying it out (its ``internal error``).
         """
         key = f"nsbc/{self.daemon.rig}/cmd/{name}"
+        started = time.monotonic()
         replies = self.session.get(key, payload=payload or None, timeout=timeout_s)
         for reply in replies:
             if reply.ok is None:
                 continue
             answer = json.loads(reply.ok.payload.to_bytes())
             if not answer.get("ok"):
-                raise CommandRefusedError(f"{name} refused: {answer.get('error')}")
+                error = str(answer.get("error") or "no reason given")
+                if error.startswith("internal error"):
+                    detail = error.partition(":")[2].strip() or error
+                    raise DaemonFailedError(
+                        f"the daemon failed while carrying out {name} ({detail}): a bug "
+                        "in nsbc-rt; its log has the details (journalctl -u nsbc-rt under "
+                        "systemd) and `nsbc-rt status` shows the state it is in")
+                raise CommandRefusedError(f"{name} refused: {error}")
             return answer
+        if time.monotonic() - started < 0.9 * timeout_s:  # answered at once: nobody serves it
+            raise DaemonUnreachableError(
+                f"no daemon of rig {self.daemon.rig!r} serves {name} at {self.where}"
+                f"{self.config_text}: something listens there, but not this rig's daemon; "
+                "is [daemon] rig the running daemon's?")
         raise DaemonUnreachableError(
-            f"no nsbc-rt daemon answered {key} within {timeout_s:g} s (is "
-            f"`nsbc-rt daemon` running for rig {self.daemon.rig!r} on port "
-            f"{self.daemon.port}?)")
+            f"the daemon of rig {self.daemon.rig!r} at {self.where} did not answer {name} "
+            f"within {timeout_s:g} s: is it hung? (`nsbc-rt estop` on the rig PC aborts "
+            "without it)")
 
     def close(self) -> None:
         """Close the session (idempotent)."""

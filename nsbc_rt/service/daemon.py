@@ -18,7 +18,16 @@ live loop.  When the daemon dies the kernel tells the hard loop, which aborts
 the run and leaves.  ``stop`` and ``abort`` take the control block's priority
 channel, ahead of (and never waiting for) any other command.  Files are
 created with umask 027 (folders 0750, files 0640; shared memory 0600).
-Nothing here runs per sample.
+
+The daemon speaks for itself on stderr (:mod:`nsbc_rt.service.journal`: one
+line each, with a level, journald's priority under systemd): ready (rig,
+driver, config, endpoints), every state change of note, each fault latched
+(names and sample), each run's end with its outcome
+(:mod:`nsbc_rt.service.outcome`), the restart of a child and the shutdown.  It
+learns of them by reading the hard loop's event ring (as the logger and the
+telemetry do) every 0.2 s and before each ``status`` reply, which carries the
+latched faults, the sample of the first and the last run's outcome until
+``clear`` or the next start.  Nothing here runs per sample.
 """
 
 from __future__ import annotations
@@ -46,6 +55,8 @@ from nsbc_rt.rt.plan import save_plan
 from nsbc_rt.rt.ring import EventRing, SampleRing
 from nsbc_rt.rt.states import Command, State, next_state
 from nsbc_rt.rt.supervisor import describe_flags
+from nsbc_rt.service.journal import log as journal
+from nsbc_rt.service.journal import setup_logging
 from nsbc_rt.service.lifeline import (
     DAEMON_LOCK,
     HARDLOOP_LOCK,
@@ -61,6 +72,7 @@ from nsbc_rt.service.payloads import (  # PayloadError, decode_load_payload: mov
     decode_load_payload,
     encode_reply,
 )
+from nsbc_rt.service.run_watch import RunWatch
 from nsbc_rt.service.systemd import notify
 from nsbc_rt.service.telemetry import band_arg
 from nsbc_rt.service.zenoh_session import close_session
@@ -117,7 +129,9 @@ class Daemon:
         self.last_run: dict | None = None
         self.preflight_verdicts: dict = {}     # model name -> PreflightVerdict
         self.stopping = threading.Event()
+        self.stop_signal: int | None = None    # the signal that asked the daemon to stop
         self.lock_file = RigLock(self.run_dir / DAEMON_LOCK)
+        self.watch: RunWatch | None = None    # what the hard loop's events say
 
     # ------------------------------------------------------------------ processes
     def child_command(self, name: str) -> list[str]:
@@ -160,7 +174,7 @@ class Daemon:
         for path in (self.paths.samples, self.paths.events, self.paths.control,
                      self.paths.current_run):
             if path.exists():
-                print(f"nsbc-rt daemon: removing stale {path}", file=sys.stderr)
+                journal.warning("removing stale %s", path)
                 path.unlink()
 
     def claim_rig(self) -> None:
@@ -197,6 +211,7 @@ class Daemon:
         self.events = EventRing(self.paths.events, 4096, create=True)
         self.control = cb.ControlBlock(self.paths.control, create=True)
         self.control.set("daemon_pid", os.getpid())
+        self.watch = RunWatch(self.events, self.control, self.config.sample_rate_hz)
         self._spawn("hardloop")
         self._wait_loop_ready()
 
@@ -213,6 +228,21 @@ class Daemon:
             self.queryables.append(self.session.declare_queryable(
                 key, lambda query, name=name: self._on_query(name, query)))
         notify("READY=1\nSTATUS=loop running, IDLE")
+        journal.info("ready: %s", self.describe())
+
+    def describe(self) -> str:
+        """Rig, driver, config and endpoints, for the ready line."""
+        from nsbc_rt.service import zenoh_config as zc
+
+        daemon = self.config.daemon
+        zenoh = (zc.load_zenoh_config(daemon.zenoh, allow_remote=daemon.allow_remote)
+                 if daemon.zenoh else zc.listen_config(daemon.port))
+        listen = ", ".join(zc.endpoints(zenoh, "listen")) or "(no listen endpoint)"
+        base = f"nsbc/{self.rig}"
+        return (f"rig {self.rig}, driver {self.config.driver.backend}, "
+                f"{self.config.sample_rate_hz:g} Hz, config {Path(self.config_path).resolve()}, "
+                f"zenoh {listen}, commands {base}/cmd/*, telemetry {base}/telemetry, "
+                f"status {base}/status, events {base}/events, runs in {self.run_dir}")
 
     def _wait_loop_ready(self, timeout_s: float = 60.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -230,17 +260,17 @@ class Daemon:
         watchdog = "WATCHDOG_USEC" in os.environ
         last_beat = -1
         while not self.stopping.is_set():
+            self.watch.follow()
             loop = self.children["hardloop"]
             if loop.poll() is not None:
-                print(f"nsbc-rt daemon: the hard loop died (code {loop.returncode})",
-                      file=sys.stderr)
+                journal.critical("the hard loop died (code %s)", loop.returncode)
                 return 1
             for name in ("telemetry", "logger"):
                 proc = self.children.get(name)
                 if proc is not None and proc.poll() is not None and not self.stopping.is_set():
                     self.restarts[name] += 1
-                    print(f"nsbc-rt daemon: {name} exited (code {proc.returncode}); "
-                          f"restart {self.restarts[name]}", file=sys.stderr)
+                    journal.warning("%s exited (code %s); restart %d", name,
+                                    proc.returncode, self.restarts[name])
                     self._spawn(name)
             beat = self.control.get("heartbeat")
             if watchdog and beat != last_beat:  # the loop itself proves it is alive
@@ -259,13 +289,20 @@ class Daemon:
         if not self.lock_file.held:
             return
         notify("STOPPING=1")
+        journal.info("shutting down" + (f" ({signal.Signals(self.stop_signal).name})"
+                                        if self.stop_signal else ""))
         if self.control is not None and self.children.get("hardloop") is not None:
             if self.children["hardloop"].poll() is None:
+                if State(self.control.get("state")) in (State.RUNNING, State.RAMP_DOWN):
+                    journal.warning("run %d is moving the table: ramping it down first",
+                                    self.control.get("run_id"))
                 try:
                     self.control.send(Command.SHUTDOWN, "", timeout_s=5.0)
                     self.children["hardloop"].wait(timeout=30)
                 except (NsbcError, subprocess.TimeoutExpired):
+                    journal.error("the hard loop did not stop within 30 s: killed")
                     self.children["hardloop"].kill()
+            self.watch.follow()  # the run's end, if a run was stopped
         for name in ("telemetry", "logger"):
             proc = self.children.get(name)
             if proc is not None and proc.poll() is None:
@@ -276,6 +313,8 @@ class Daemon:
                     proc.kill()
         if self.session is not None:  # undeclares and close bounded, even if zenoh blocks
             close_session(self.session, undeclare=self.queryables)
+        if self.watch is not None:
+            self.watch.close()
         for shared in (self.samples, self.events, self.control):
             if shared is not None:
                 shared.close()
@@ -284,6 +323,7 @@ class Daemon:
         except FileNotFoundError:
             pass
         self.lock_file.release()
+        journal.info("stopped")
 
     # ------------------------------------------------------------------ commands
     def halt(self, name: str) -> dict:
@@ -321,6 +361,7 @@ class Daemon:
         except NsbcError as exc:
             reply = {"ok": False, "error": str(exc)}
         except Exception as exc:  # a bad payload must never crash the daemon
+            journal.error("internal error carrying out %s", name, exc_info=True)
             reply = {"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}
         reply["state"] = State(self.control.get("state")).name
         query.reply(query.key_expr, encode_reply(reply))  # <= 4 KB, one-line messages
@@ -461,6 +502,11 @@ class Daemon:
         self.loaded = {"run_id": run_id, "manifest": str(manifest_path), "plan": str(plan),
                        "samples": int(arrays["reference_accel"].size), "controller": mode,
                        "model": model, "scale": metadata["scale"]}
+        record = metadata.get("record") if isinstance(metadata.get("record"), dict) else {}
+        journal.info("loaded run %d: %s with %s at scale %g, %d samples (%.1f s), record %s",
+                     run_id, mode.upper(), model, float(metadata["scale"]),
+                     self.loaded["samples"], self.loaded["samples"] / config.sample_rate_hz,
+                     record.get("path") or record.get("format") or "?")
         return {"message": message, **self.loaded}
 
     def _next_run_id(self) -> int:
@@ -499,8 +545,17 @@ class Daemon:
         return {"message": message, **self.loaded}
 
     def status(self) -> dict:
-        """State, progress and counters of the hard loop."""
+        """State, progress and counters of the hard loop, its latched faults, the last outcome.
+
+        ``fault_names`` are the fault flags latched in the run (until ``clear``
+        or the next start), ``fault_sample`` the logged sample of the first of
+        them (``fault_time_s`` from the run's start), ``outcome`` and
+        ``outcome_text`` how the last run ended (:mod:`nsbc_rt.service.outcome`;
+        None during a run and after ``clear``): :meth:`RunWatch.status_fields
+        <nsbc_rt.service.run_watch.RunWatch.status_fields>`.
+        """
         words = self.control
+        latched = self.watch.status_fields()  # reads the events first
         total = words.get("total")
         flags = words.get("fault_flags")
         return {
@@ -513,6 +568,7 @@ class Daemon:
             "missed_deadlines": words.get("missed"),
             "fault_flags": flags,
             "faults": describe_flags(flags),
+            **latched,
             "heartbeat": words.get("heartbeat"),
             "log_fault": words.get("log_fault"),
             "log_fault_text": os.strerror(words.get("log_fault")) if words.get("log_fault")
@@ -526,9 +582,11 @@ class Daemon:
 
 def run_daemon(config_path: str) -> int:
     """``nsbc-rt daemon``: run until SIGTERM/SIGINT; return the exit code."""
+    setup_logging()
     daemon = Daemon(config_path)
 
     def on_signal(signum, frame):
+        daemon.stop_signal = signum
         daemon.stopping.set()
 
     signal.signal(signal.SIGTERM, on_signal)

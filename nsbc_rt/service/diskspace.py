@@ -11,14 +11,14 @@ folder's file system and raises :class:`LogSpaceError` when it does not fit. Not
 from __future__ import annotations
 
 import errno
-import json
 import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from nsbc_rt.errors import NsbcError
-from nsbc_rt.rt.ring import N_FIELDS, SAMPLE_FIELDS
+from nsbc_rt.rt.ring import N_FIELDS
+from nsbc_rt.service.mcap_encode import plot_message_bound
 
 #: an MCAP Message record without its data: opcode, length, channel, sequence, 2 times
 MESSAGE_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
@@ -28,8 +28,6 @@ INDEX_ENTRY = 16
 CHUNK_OVERHEAD = 9 + 8 * 3 + 4 + 4 + 4 + 8 + 3 * (9 + 2 + 4) + 200
 #: zstd's worst case on incompressible data: ZSTD_compressBound(n) ~ n + n/256 (+ frame)
 ZSTD_GROWTH = 1.0 + 1.0 / 256
-#: the longest JSON text of one number as Python writes it, e.g. -1.2345678901234567e-300
-_LONGEST_NUMBER = -1.2345678901234567e-300
 #: events, metadata (nsbc_run with its run_start, nsbc_summary), schemas, the footer
 FIXED_BYTES = 256 * 1024
 #: bytes of the manifest's JSON per reference sample when its size is not given:
@@ -75,9 +73,7 @@ def block_bytes(block_size: int = 50) -> int:
 
 def decimated_message_bytes() -> int:
     """Bytes of the longest ``/nsbc/samples_decimated`` message and its index entry [bytes]."""
-    names = [*SAMPLE_FIELDS, "wake_latency_us_max", "compute_us_max"]
-    text = json.dumps(dict.fromkeys(names, _LONGEST_NUMBER))
-    return MESSAGE_OVERHEAD + len(text.encode()) + INDEX_ENTRY
+    return MESSAGE_OVERHEAD + plot_message_bound() + INDEX_ENTRY
 
 
 def expected_log_bytes(sample_rate_hz: float, n_samples: int, *,

@@ -22,7 +22,10 @@ import ctypes.util
 import errno
 import fcntl
 import os
+import signal
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from nsbc_rt.errors import NsbcError
@@ -167,3 +170,26 @@ class DaemonWatch:
                 return False
             self.gone_at = time.monotonic()
         return time.monotonic() - self.gone_at >= self.drain_s
+
+
+def no_restore() -> None:
+    """Nothing to restore (no signal handler was installed)."""
+
+
+def stop_on_signals(stop: threading.Event) -> Callable[[], None]:
+    """Set ``stop`` on SIGINT and SIGTERM (main thread only); return a restorer.
+
+    A view (``monitor``, ``foxglove``) then leaves its loop by itself, rather than by a
+    KeyboardInterrupt raised wherever the main thread happens to be (or
+    never, if a library has taken SIGINT over).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return no_restore
+    previous = {sig: signal.signal(sig, lambda signum, frame: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    return restore

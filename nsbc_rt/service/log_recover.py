@@ -17,7 +17,9 @@ the CRCs:
 - the metadata ``nsbc_recovery``: the source, what was kept and left out.
 
 The output is read back with ``mcap.reader.make_reader(..., validate_crcs=True)`` before
-:func:`recover_part` returns. ``nsbc-rt log recover`` (:mod:`nsbc_rt.commands.log`) is
+:func:`recover_part` returns. Records are parsed with the ``mcap`` library's public reader
+(:mod:`nsbc_rt.service.mcap_records`); only the framing of a cut chunk's prefix is read
+here, from the MCAP specification. ``nsbc-rt log recover`` (:mod:`nsbc_rt.commands.log`) is
 the command line. Not real-time.
 """
 
@@ -27,23 +29,32 @@ import io
 import json
 import os
 import struct
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import lz4.frame
 import zstandard
-from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
-from mcap.stream_reader import breakup_chunk
+from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from nsbc_rt.errors import NsbcError
 from nsbc_rt.rt.ring import F_SAMPLE
-from nsbc_rt.service.mcap_read import SAMPLES_TOPIC, LogReadError, decode_block, scan_records
+from nsbc_rt.service.mcap_read import SAMPLES_TOPIC, LogReadError, decode_block
+from nsbc_rt.service.mcap_records import (
+    OP_ATTACHMENT,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_HEADER,
+    OP_MESSAGE,
+    OP_METADATA,
+    OP_SCHEMA,
+    attachment_crc_ok,
+    frame,
+    parse_records,
+    scan_records,
+)
 
 RECOVERED_SUFFIX = ".recovered.mcap"
 #: a record that ends early or holds nonsense, while parsing a salvaged chunk
@@ -228,18 +239,27 @@ class _Copier:
         self.rec.metadata += 1
 
     def attachment(self, body: bytes) -> None:
-        stored = int.from_bytes(body[-4:], "little")
-        if stored and stored != zlib.crc32(body[:-4]):
+        if not attachment_crc_ok(body):
             self.rec.bad_attachments += 1
             return
-        att = Attachment.read(_stream(body))
+        att = _one(OP_ATTACHMENT, body, Attachment)
         self.writer.add_attachment(att.create_time, att.log_time, att.name, att.media_type,
                                    att.data)
         self.rec.attachments += 1
 
 
-def _stream(body: bytes) -> ReadDataStream:
-    return ReadDataStream(io.BytesIO(body))
+def _one(opcode: int, body: bytes, kind: type):
+    """The record ``kind`` of ``opcode`` with ``body``, parsed by the ``mcap`` library.
+
+    Raises
+    ------
+    McapError
+        It does not parse as one such record.
+    """
+    records = parse_records(frame(opcode, body), validate_crcs=False)
+    if len(records) != 1 or not isinstance(records[0], kind):
+        raise McapError(f"not a {kind.__name__} record")
+    return records[0]
 
 
 def _decompress_prefix(compression: str, data: bytes) -> bytes:
@@ -255,35 +275,30 @@ def _decompress_prefix(compression: str, data: bytes) -> bytes:
 
 def _cut_chunk_records(body: bytes) -> list:
     """The complete records at the start of a chunk whose end is missing."""
-    s = _stream(body)
+    # the chunk's fields (MCAP specification): message start and end times, uncompressed
+    # size, uncompressed CRC (unusable for a part of the records), compression, records
+    head = struct.Struct("<QQQII")
     try:
-        for _ in range(3):  # message start and end times, uncompressed size
-            s.read8()
-        s.read4()  # CRC of the whole records: unusable for a part of them
-        compression = s.read_prefixed_string()
-        length = s.read8()
-    except _PARSE_ERRORS:
+        *_, name_length = head.unpack_from(body, 0)
+        pos = head.size
+        compression = body[pos:pos + name_length].decode()
+        pos += name_length
+        (length,) = struct.unpack_from("<Q", body, pos)
+    except (struct.error, UnicodeDecodeError):
         return []
-    data = body[s.count:s.count + length]
+    data = body[pos + 8:pos + 8 + length]
     try:
         raw = _decompress_prefix(compression, data)
     except (zstandard.ZstdError, RuntimeError):
         return []
     records, pos = [], 0
+    kinds = {OP_MESSAGE: Message, OP_SCHEMA: Schema, OP_CHANNEL: Channel}
     while pos + 9 <= len(raw):
         opcode, n = struct.unpack_from("<BQ", raw, pos)
-        if pos + 9 + n > len(raw):
-            break
-        part = _stream(raw[pos + 9:pos + 9 + n])
+        if pos + 9 + n > len(raw) or opcode not in kinds:
+            break  # cut, or not what a chunk holds: the rest is not to be trusted
         try:
-            if opcode == Opcode.MESSAGE:
-                records.append(Message.read(part, n))
-            elif opcode == Opcode.SCHEMA:
-                records.append(Schema.read(part))
-            elif opcode == Opcode.CHANNEL:
-                records.append(Channel.read(part))
-            else:
-                break  # a chunk holds nothing else: the rest is not to be trusted
+            records.append(_one(opcode, raw[pos + 9:pos + 9 + n], kinds[opcode]))
         except _PARSE_ERRORS:
             break
         pos += 9 + n
@@ -296,18 +311,18 @@ def _copy_record(f: io.BufferedReader, copier: _Copier, opcode: int, offset: int
     and footer are left: the Writer makes new ones)."""
     f.seek(offset)
     body = f.read(length)
-    if opcode == Opcode.SCHEMA:
-        copier.schema(Schema.read(_stream(body)))
-    elif opcode == Opcode.CHANNEL:
-        copier.channel(Channel.read(_stream(body)))
-    elif opcode == Opcode.MESSAGE:
-        copier.message(Message.read(_stream(body), length))
-    elif opcode == Opcode.METADATA:
-        copier.metadata(Metadata.read(_stream(body)))
-    elif opcode == Opcode.ATTACHMENT:
+    if opcode == OP_SCHEMA:
+        copier.schema(_one(opcode, body, Schema))
+    elif opcode == OP_CHANNEL:
+        copier.channel(_one(opcode, body, Channel))
+    elif opcode == OP_MESSAGE:
+        copier.message(_one(opcode, body, Message))
+    elif opcode == OP_METADATA:
+        copier.metadata(_one(opcode, body, Metadata))
+    elif opcode == OP_ATTACHMENT:
         copier.attachment(body)
-    elif opcode == Opcode.CHUNK:
-        records = breakup_chunk(Chunk.read(_stream(body)), validate_crc=True)
+    elif opcode == OP_CHUNK:
+        records = parse_records(frame(opcode, body), validate_crcs=True)
         copier.rec.chunks += 1
         copier.records(records)
 
@@ -317,7 +332,7 @@ def _copy(f: io.BufferedReader, copier: _Copier, index: list, rec: Recovery) -> 
         try:
             _copy_record(f, copier, opcode, offset, length)
         except (*_PARSE_ERRORS, zstandard.ZstdError, RuntimeError):
-            if opcode == Opcode.CHUNK:
+            if opcode == OP_CHUNK:
                 rec.bad_chunks += 1
             else:
                 rec.bad_records += 1
@@ -325,7 +340,7 @@ def _copy(f: io.BufferedReader, copier: _Copier, index: list, rec: Recovery) -> 
         return
     f.seek(rec.end)
     opcode = f.read(9)[0]
-    if opcode == Opcode.CHUNK:
+    if opcode == OP_CHUNK:
         rec.cut_chunk = True
         copier.records(_cut_chunk_records(f.read()), salvaged=True)
 
@@ -380,9 +395,12 @@ def recover_part(source: str | Path, out: str | Path | None = None) -> Recovery:
             raise RecoverError(f"{source}: not an MCAP file (no MCAP magic)") from exc
         rec.source_bytes = os.fstat(f.fileno()).st_size
         header = None
-        if index and index[0][0] == Opcode.HEADER:
+        if index and index[0][0] == OP_HEADER:
             f.seek(index[0][1])
-            header = Header.read(_stream(f.read(index[0][2])))
+            try:
+                header = _one(OP_HEADER, f.read(index[0][2]), Header)
+            except _PARSE_ERRORS:
+                header = None
         if out.exists() and out.resolve() == source.resolve():
             raise RecoverError(f"{source}: the output would overwrite the part")
         try:

@@ -4,51 +4,57 @@
 per sample field, each sample once, with the manifest and the events. :func:`read_part` reads
 one part file. It tolerates a missing footer and a truncated last chunk (logger killed), and
 with ``tail`` it decodes only the last chunks, which is what a restarted logger needs to
-resume a run. :func:`decode_block` decodes one ``/nsbc/samples`` message.
-:func:`scan_records` walks a file's top-level records by their length fields, which is how
-these functions and :mod:`nsbc_rt.service.log_recover` find the complete ones.
+resume a run. :func:`decode_block` decodes one ``/nsbc/samples`` message. The records are
+found by their length fields (:func:`~nsbc_rt.service.mcap_records.scan_records`) and parsed
+with the ``mcap`` library's public reader, which is how these functions and
+:mod:`nsbc_rt.service.log_recover` find the complete ones.
 
 The format's constants (:data:`FORMAT`, the topics, :data:`SCHEMA_DIR`) are defined here: the
 logger reads earlier parts to resume a run, so it imports from this module and never the
 other way round. The layout of the files is described in :mod:`nsbc_rt.service.mcap_log` and
-in ``schemas/``.
+in ``schemas/``. Files of the first format (``nsbc-rt-log/1``: the manifest attached as
+``manifest.json``, uncompressed) are read too.
 """
 
 from __future__ import annotations
 
-import io
 import json
-import os
 import re
 import struct
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
-from mcap.data_stream import ReadDataStream
-from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Chunk, Message, Metadata
-from mcap.stream_reader import breakup_chunk
+import zstandard
+from mcap.records import Attachment, Channel, Message, Metadata
 
-from nsbc_rt.errors import NsbcError
 from nsbc_rt.rt.ring import F_SAMPLE, N_FIELDS, SAMPLE_FIELDS
+from nsbc_rt.service.mcap_records import (  # noqa: F401 - scan_records: part of this API
+    OP_ATTACHMENT,
+    OP_CHUNK,
+    OP_METADATA,
+    LogReadError,
+    attachment_crc_ok,
+    parse_records,
+    record_bytes,
+    scan_records,
+)
 
-FORMAT = "nsbc-rt-log/1"
+FORMAT = "nsbc-rt-log/2"
 SAMPLES_TOPIC = "/nsbc/samples"
 DECIMATED_TOPIC = "/nsbc/samples_decimated"
 EVENTS_TOPIC = "/nsbc/events"
+LOG_TOPIC = "/nsbc/log"
+#: the attachment of the run's manifest: its file, byte for byte, zstd-compressed
+MANIFEST_ATTACHMENT = "manifest.json.zst"
+MANIFEST_MEDIA_TYPE = "application/zstd"
 SCHEMA_DIR = Path(__file__).with_name("schemas")
 #: CDR encapsulation header (little-endian) that starts every ``SampleBlock`` message
 CDR_LE = b"\x00\x01\x00\x00"
-_MAGIC = b"\x89MCAP0\r\n"
-
-
-class LogReadError(NsbcError, ValueError):
-    """A file is not an nsbc-rt MCAP log, or log parts do not belong to one run."""
-
-    exit_code = 2
+#: the largest manifest a reader decompresses [bytes]
+_MAX_MANIFEST = 1 << 31
 
 
 # ---------------------------------------------------------------- reading
@@ -61,54 +67,32 @@ def decode_block(data: bytes) -> np.ndarray:
     return np.frombuffer(data, "<f8", offset=4).reshape(N_FIELDS, n + 1)[:, 1:].T.copy()
 
 
-def scan_records(f: io.BufferedReader) -> tuple[list[tuple[int, int, int]], int, bool]:
-    """Walk the top-level records of an MCAP file by their length fields.
-
-    Returns
-    -------
-    records
-        ``[(opcode, body offset [bytes], body length [bytes])]`` of the complete records,
-        in file order, up to the footer.
-    end
-        Offset just past the last complete record [bytes]; what follows it, up to the end
-        of the file, is a record cut short (writer killed, disk full, file truncated).
-    complete
-        Whether the file ends with its footer and closing magic.
-
-    Raises
-    ------
-    LogReadError
-        If the file does not start with the MCAP magic.
-    """
-    size = os.fstat(f.fileno()).st_size
-    f.seek(0)
-    if f.read(8) != _MAGIC:
-        raise LogReadError(f"{f.name}: not an MCAP file")
-    records, pos = [], 8
-    while pos + 9 <= size:
-        f.seek(pos)
-        opcode, length = struct.unpack("<BQ", f.read(9))
-        if pos + 9 + length > size:
-            break
-        records.append((opcode, pos + 9, length))
-        pos += 9 + length
-        if opcode == Opcode.FOOTER:
-            f.seek(pos)
-            return records, pos, f.read(8) == _MAGIC
-    return records, pos, False
-
-
-def _body(f: io.BufferedReader, offset: int, length: int) -> ReadDataStream:
-    f.seek(offset)
-    return ReadDataStream(io.BytesIO(f.read(length)))
-
-
-def _chunk(f: io.BufferedReader, offset: int, length: int) -> list | None:
+def _chunk(f: BinaryIO, offset: int, length: int) -> list | None:
     """Records of a chunk, or None if it does not decode (corrupt)."""
     try:
-        return breakup_chunk(Chunk.read(_body(f, offset, length)), validate_crc=True)
+        return parse_records(record_bytes(f, offset, length))
     except Exception:  # noqa: BLE001 - any decompression/CRC/parse failure means corrupt
         return None
+
+
+def _single(raw: bytes, kind: type) -> Any:
+    """The record of type ``kind`` in ``raw`` (one record), or None if it is not one."""
+    try:
+        records = parse_records(raw)
+    except Exception:  # noqa: BLE001 - a damaged record is left out, as a damaged chunk is
+        return None
+    return records[0] if len(records) == 1 and isinstance(records[0], kind) else None
+
+
+def _manifest(att: Attachment) -> bytes | None:
+    """The manifest's bytes in attachment ``att``, or None if it is not the manifest."""
+    if att.name == MANIFEST_ATTACHMENT:
+        try:
+            return zstandard.ZstdDecompressor().decompress(att.data,
+                                                           max_output_size=_MAX_MANIFEST)
+        except zstandard.ZstdError:
+            return None
+    return att.data if att.name == "manifest.json" else None  # format 1
 
 
 @dataclass
@@ -120,7 +104,8 @@ class LogPart:
     metadata
         Metadata records by name (``nsbc_run``, ``nsbc_manifest``, ``nsbc_summary``).
     manifest
-        Bytes of the ``manifest.json`` attachment, or None.
+        The manifest's bytes (the ``manifest.json.zst`` attachment, decompressed), or None
+        (no such attachment, or its CRC fails).
     blocks, block_seqs
         Sample blocks (n, N_FIELDS) in file order and their MCAP sequences.
     events
@@ -176,14 +161,15 @@ def read_part(path: str | Path, *, tail: bool = False) -> LogPart:
         part.truncated = not complete
         chunks = []
         for opcode, offset, length in index:
-            if opcode == Opcode.METADATA:
-                md = Metadata.read(_body(f, offset, length))
-                part.metadata[md.name] = md.metadata
-            elif opcode == Opcode.ATTACHMENT and part.manifest is None:
-                att = Attachment.read(_body(f, offset, length))
-                if att.name == "manifest.json":
-                    part.manifest = att.data
-            elif opcode == Opcode.CHUNK:
+            if opcode == OP_METADATA:
+                md = _single(record_bytes(f, offset, length), Metadata)
+                if md is not None:
+                    part.metadata[md.name] = md.metadata
+            elif opcode == OP_ATTACHMENT and part.manifest is None:
+                raw = record_bytes(f, offset, length)
+                att = _single(raw, Attachment) if attachment_crc_ok(raw[9:]) else None
+                part.manifest = _manifest(att) if att is not None else None
+            elif opcode == OP_CHUNK:
                 chunks.append((offset, length))
         topics: dict[int, str] = {}
         decoded: dict[int, list | None] = {}
@@ -236,7 +222,9 @@ def read_run(paths: str | Path | Iterable[str | Path], *, siblings: bool = True)
         (dict or None), ``events`` (list of dicts), ``dropped`` (samples missing from
         0 to the run_end's ``samples``, or to the last sample), ``dropped_reported`` (the
         sum of the logger's ``logger_dropped`` events), ``duplicates``, ``run_id``,
-        ``sample_rate_hz``, ``t0_unix_ns``, ``run_end`` (event or None), ``complete`` (the
+        ``sample_rate_hz``, ``t0_unix_ns``, ``monotonic_to_unix_ns`` (a row's wall-clock
+        time is ``monotonic_to_unix_ns + cycle_start_s * 1e9`` [ns]; None in a format-1
+        file), ``run_end`` (event or None), ``complete`` (the
         run_end is on file), ``parts`` (paths), ``truncated`` (one bool per part) and
         ``skipped_parts`` (paths).
     """
@@ -275,6 +263,7 @@ def read_run(paths: str | Path | Iterable[str | Path], *, siblings: bool = True)
     expected = int(run_end["samples"]) if run_end else int(unique[-1]) + 1 if len(unique) else 0
     manifest = next((p.manifest for p in parts if p.manifest is not None), None)
     run = parts[0].run
+    offset = run.get("monotonic_to_unix_ns", "")
     out.update(
         manifest=json.loads(manifest) if manifest else None, events=events,
         dropped=expected - int(np.count_nonzero(unique < expected)),
@@ -282,7 +271,9 @@ def read_run(paths: str | Path | Iterable[str | Path], *, siblings: bool = True)
                              if ev.get("type") == "logger_dropped"),
         duplicates=len(samples) - len(unique), run_id=int(run.get("run_id", 0)),
         sample_rate_hz=float(run.get("sample_rate_hz", "nan")),
-        t0_unix_ns=int(run.get("t0_unix_ns", 0)), run_end=run_end,
+        t0_unix_ns=int(run.get("t0_unix_ns", 0)),
+        monotonic_to_unix_ns=int(offset) if offset.lstrip("-").isdigit() else None,
+        run_end=run_end,
         complete=run_end is not None, parts=[str(p.path) for p in parts],
         truncated=[p.truncated for p in parts], skipped_parts=skipped)
     return out

@@ -11,6 +11,15 @@ no scouting unless the config says otherwise. It subscribes to
 * ``nsbc/<rig>/events``: the last event, such as a state change or a fault with what
   tripped.
 
+It also asks the daemon for its status (``nsbc/<rig>/cmd/status``, as ``nsbc-rt
+status`` does) once a second and at each change of state: that reply carries the
+faults latched in the run (the telemetry's ``fault_flags`` are the latest sample's,
+0 once the ramp-down has begun), the sample of the first and the last run's outcome
+(COMPLETED, STOPPED at N %, ABORTED, FAULT ...).  The monitor shows the latched
+faults until ``clear``; a fault event it receives counts at once, before the next
+reply.  Sigma is computed only while RUNNING: outside it the monitor shows ``-``,
+not the value the last running sample left.
+
 It redraws about 5 times a second. On a terminal it redraws in place. When the output
 is not a terminal it appends one block a second. ``once=True`` prints one snapshot and
 returns, for scripts and tests. It waits for a status and up to a second of samples
@@ -27,166 +36,40 @@ import math
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any, TextIO
 
 import numpy as np
 
+from nsbc_rt.metrics import format_similarity
 from nsbc_rt.service import zenoh_config as zc
-from nsbc_rt.service.telemetry_codec import (
-    BatchTracker,
-    TelemetryError,
-    decode_batch,
-    decode_event,
-    decode_header,
-    decode_status,
-    key_expressions,
+from nsbc_rt.service.lifeline import no_restore, stop_on_signals
+from nsbc_rt.service.monitor_state import (  # noqa: F401 - KEPT, SignalWindow: re-exported
+    KEPT,
+    SIGNALS,
+    WINDOW_S,
+    Faults,
+    MonitorState,
+    SignalWindow,
+    Snapshot,
+    fault_names,
 )
+from nsbc_rt.service.telemetry_codec import key_expressions
 from nsbc_rt.service.zenoh_session import close_session
 
 REFRESH_HZ = 5.0        #: redraws per second on a terminal
 PIPE_REFRESH_S = 1.0    #: one block per this many seconds when not a terminal [s]
-WINDOW_S = 1.0          #: signal window of the rms and the sparkline [s]
 STALE_S = 2.0           #: status older than this is flagged [s]
+DAEMON_PERIOD_S = 1.0   #: how often the daemon's status is asked for [s]
+DAEMON_TIMEOUT_S = 1.0  #: how long one such query waits [s]
 SPARK_WIDTH = 32        #: characters of a sparkline
 BAR_WIDTH = 30          #: characters of the progress bar
 
-#: (field, label, unit) of the signal rows, in display order
-SIGNALS = (
-    ("reference_accel", "reference accel", "m/s^2"),
-    ("table_accel", "table accel", "m/s^2"),
-    ("drive", "drive", "m"),
-    ("sigma", "sigma", "m/s^2"),
-)
-_KEPT = ("time_s", *(name for name, _, _ in SIGNALS))
+#: signals the controller computes only while RUNNING (elsewhere a held value)
+RUNNING_ONLY = ("sigma",)
+_RUNNING = 3  # State.RUNNING (nsbc_rt.rt.states), as a float in the batches
 _SPARK_UNICODE = "▁▂▃▄▅▆▇█"
 _SPARK_ASCII = "_.-~=*#@"
-
-
-# --------------------------------------------------------------------------- received state
-class SignalWindow:
-    """The last ``window_s`` seconds of the monitored fields (by ``time_s``)."""
-
-    def __init__(self, window_s: float = WINDOW_S):
-        self.window_s = window_s
-        self.blocks: deque[dict[str, np.ndarray]] = deque()
-        self.run_id: int | None = None
-
-    def add(self, run_id: int, data: Mapping[str, np.ndarray]) -> None:
-        """Append one batch (field -> values). A new run or a time jump clears the window."""
-        if data["time_s"].size == 0:
-            return
-        block = {name: np.array(data[name], dtype=np.float64) for name in _KEPT}
-        if run_id != self.run_id or (self.blocks and
-                                     block["time_s"][0] < self.blocks[-1]["time_s"][-1]):
-            self.blocks.clear()
-            self.run_id = run_id
-        self.blocks.append(block)
-        latest = block["time_s"][-1]
-        while self.blocks and self.blocks[0]["time_s"][-1] <= latest - self.window_s:
-            self.blocks.popleft()
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Field -> values of the window (the oldest batch trimmed to the window)."""
-        if not self.blocks:
-            return {name: np.empty(0) for name in _KEPT}
-        joined = {name: np.concatenate([b[name] for b in self.blocks]) for name in _KEPT}
-        keep = joined["time_s"] > joined["time_s"][-1] - self.window_s
-        return {name: values[keep] for name, values in joined.items()}
-
-    @property
-    def span_s(self) -> float:
-        """Time covered by the window [s] (0 with fewer than two samples)."""
-        t = self.arrays()["time_s"]
-        return float(t[-1] - t[0]) if t.size >= 2 else 0.0
-
-
-class MonitorState:
-    """Everything the monitor received, updated from Zenoh callbacks (thread-safe)."""
-
-    def __init__(self, window_s: float = WINDOW_S):
-        self.lock = threading.Lock()
-        self.status: dict | None = None
-        self.status_at: float | None = None
-        self.n_status = 0
-        self.window = SignalWindow(window_s)
-        self.tracker = BatchTracker()
-        self.batch_times: deque[float] = deque(maxlen=1000)
-        self.first_batch_at: float | None = None
-        self.bad_payloads = 0
-        self.last_event: dict | None = None
-        self.n_events = 0
-
-    def on_status(self, payload: bytes) -> None:
-        try:
-            status = decode_status(payload)
-        except TelemetryError:
-            with self.lock:
-                self.bad_payloads += 1
-            return
-        with self.lock:
-            self.status, self.status_at = status, time.monotonic()
-            self.n_status += 1
-
-    def on_batch(self, payload: bytes) -> None:
-        try:
-            header = decode_header(payload)
-            data = decode_batch(payload)
-        except TelemetryError:
-            with self.lock:
-                self.bad_payloads += 1
-            return
-        with self.lock:
-            self.tracker.feed(header)
-            now = time.monotonic()
-            self.batch_times.append(now)
-            if self.first_batch_at is None:
-                self.first_batch_at = now
-            self.window.add(header.run_id, data)
-
-    def on_event(self, payload: bytes) -> None:
-        try:
-            envelope = decode_event(payload)
-        except TelemetryError:
-            with self.lock:
-                self.bad_payloads += 1
-            return
-        with self.lock:
-            self.last_event = envelope
-            self.n_events += 1
-
-    def snapshot(self) -> Snapshot:
-        """A consistent copy for rendering."""
-        now = time.monotonic()
-        with self.lock:
-            times = [t for t in self.batch_times if t > now - 2.0]
-            span = min(2.0, now - self.first_batch_at) if self.first_batch_at else 0.0
-            return Snapshot(
-                status=dict(self.status) if self.status else None,
-                status_age_s=None if self.status_at is None else now - self.status_at,
-                signals=self.window.arrays(),
-                batches=self.tracker.batches, lost_batches=self.tracker.lost_batches,
-                lost_samples=self.tracker.lost_samples,
-                batch_rate_hz=len(times) / span if span > 0.1 else 0.0,
-                bad_payloads=self.bad_payloads,
-                last_event=self.last_event)
-
-
-@dataclass
-class Snapshot:
-    """What one redraw shows (see :func:`render`)."""
-
-    status: dict | None
-    status_age_s: float | None
-    signals: dict[str, np.ndarray]
-    batches: int = 0
-    lost_batches: int = 0
-    lost_samples: int = 0
-    batch_rate_hz: float = 0.0
-    bad_payloads: int = 0
-    last_event: dict | None = None
 
 
 # --------------------------------------------------------------------------- rendering
@@ -215,6 +98,13 @@ def _num(value: Any, fmt: str = "{:.1f}", missing: str = "-") -> str:
         return str(value)
 
 
+def _similarity(value: Any) -> str:
+    """A similarity [%] with the digits it needs (a small one is not a bare 0.00)."""
+    if not isinstance(value, (int, float)) or not math.isfinite(value):
+        return "- %"
+    return format_similarity(float(value))
+
+
 def _bar(fraction: float | None, width: int = BAR_WIDTH, ascii_only: bool = False) -> str:
     if fraction is None:
         return "[" + " " * width + "]    -"
@@ -224,16 +114,35 @@ def _bar(fraction: float | None, width: int = BAR_WIDTH, ascii_only: bool = Fals
     return f"[{fill * full}{empty * (width - full)}] {100 * fraction:5.1f} %"
 
 
-def _faults(flags: Any) -> str:
-    if not flags:
-        return "none"
-    try:
-        from nsbc_rt.rt.supervisor import describe_flags
+def _faults_line(faults: Faults | None, status: dict) -> str:
+    """``faults DIVERGENCE (0x80) at sample 339 (t = 0.339 s), latched until clear``.
 
-        names = describe_flags(int(flags))
-    except (ImportError, ValueError, TypeError):  # pragma: no cover - supervisor always there
-        names = []
-    return f"{', '.join(names) or 'flags'} (0x{int(flags):x})"
+    Without ``faults`` (a snapshot made by hand), the telemetry status's flags.
+    """
+    state = status.get("state")
+    if faults is None:
+        flags = int(status.get("fault_flags") or 0)
+        faults = Faults(tuple(fault_names(flags)), flags, None, None, "telemetry")
+    if not (faults.names or faults.flags):
+        return "faults   none"
+    text = ", ".join(faults.names) or "flags"
+    if faults.flags:
+        text += f" (0x{faults.flags:x})"
+    if faults.sample is not None:
+        text += f" at sample {faults.sample}"
+        if faults.time_s is not None:
+            text += f" (t = {faults.time_s:.3f} s)"
+    if faults.source == "telemetry":
+        return f"faults   {text} in the latest sample"
+    return f"faults   {text}, latched" + (" until `nsbc-rt clear`" if state == "FAULT" else "")
+
+
+def _outcome_line(daemon: dict | None, state: str | None) -> str:
+    """The last run's outcome from the daemon's status (``-`` during a run or unknown)."""
+    text = (daemon or {}).get("outcome_text")
+    if state in ("RUNNING", "RAMP_DOWN"):
+        return "outcome  - (run in progress)"
+    return f"outcome  {text}" if text else "outcome  -"
 
 
 def _stats(block: Any) -> str:
@@ -276,14 +185,18 @@ def render(snapshot: Snapshot, *, rig: str = "?", endpoint: str = "",
                      f"{_num(s.get('reference_samples'), '{}')}   "
                      f"t {_num(s.get('time_s'), '{:.2f}')} s   "
                      f"{_num(s.get('sample_rate_hz'), '{:.0f}')} Hz{stale}")
+        state = s.get("state")
+        moving = state in ("RUNNING", "RAMP_DOWN")
         lines.append("progress " + _bar(s.get("progress"), ascii_only=ascii_only))
-        lines.append(f"S_t {_num(s.get('S_t'), '{:.2f}')} %   S_f {_num(s.get('S_f'), '{:.2f}')} %"
-                     f" (on {_num(s.get('S_f_samples'), '{}')} samples)")
+        lines.append(_faults_line(snapshot.faults, s))
+        lines.append(_outcome_line(snapshot.daemon, state))
+        lines.append(f"S_t {_similarity(s.get('S_t'))}   S_f {_similarity(s.get('S_f'))}"
+                     f" (on {_num(s.get('S_f_samples'), '{}')} samples"
+                     + (")" if moving else " of the last run)"))
         lines.append(f"overruns {_num(s.get('overruns'), '{}')}   missed deadlines "
                      f"{_num(s.get('missed_deadlines'), '{}')}   dropped "
                      f"{_num(s.get('dropped_samples'), '{}')} (total "
-                     f"{_num(s.get('dropped_samples_total'), '{}')})   faults "
-                     f"{_faults(s.get('fault_flags'))}")
+                     f"{_num(s.get('dropped_samples_total'), '{}')})")
         lines.append(f"latency {_stats(s.get('latency_us'))}   (run max "
                      f"{_num(s.get('latency_max_run_us'))} us)")
         lines.append(f"compute {_stats(s.get('compute_us'))}")
@@ -297,13 +210,18 @@ def render(snapshot: Snapshot, *, rig: str = "?", endpoint: str = "",
     lines.append("")
     lines.append(f"{'signal':<16} {'unit':<6} {'latest':>11} {'rms ' + f'{span:.1f} s':>11}  "
                  "last second")
+    states = signals.get("state", np.empty(0))
     for name, label, unit in SIGNALS:
         values = signals.get(name, np.empty(0))
+        if name in RUNNING_ONLY and values.size == states.size:
+            values = np.where(states == _RUNNING, values, np.nan)
         finite = values[np.isfinite(values)] if values.size else values
         latest = _num(float(values[-1]) if values.size else None, "{:+.4g}")
         rms = _num(float(np.sqrt(np.mean(finite ** 2))) if finite.size else None, "{:.4g}")
-        lines.append(f"{label:<16} {unit:<6} {latest:>11} {rms:>11}  "
-                     f"{sparkline(values, ascii_only=ascii_only)}")
+        spark = sparkline(values, ascii_only=ascii_only)
+        if name in RUNNING_ONLY and values.size and not finite.size:
+            spark = "(not running)"
+        lines.append(f"{label:<16} {unit:<6} {latest:>11} {rms:>11}  {spark}")
     lines.append("")
     lines.append(f"last event: {_event_line(snapshot.last_event)}")
     return "\n".join(lines)
@@ -322,6 +240,25 @@ def _open_session(config, timeout_s: float):
             if time.monotonic() >= deadline:
                 raise
             time.sleep(0.25)
+
+
+def _ask_daemon(session, key: str, state: MonitorState, stop: threading.Event,
+                period_s: float = DAEMON_PERIOD_S, timeout_s: float = DAEMON_TIMEOUT_S) -> None:
+    """Ask for the daemon's status every ``period_s`` (at once after a change of state)
+    until ``stop`` is set; runs in its own thread."""
+    while not stop.is_set():
+        state.wake.clear()
+        try:
+            for reply in session.get(key, timeout=timeout_s):
+                if reply.ok is not None:
+                    state.on_daemon_status(reply.ok.payload.to_bytes())
+                    break
+        except Exception:  # zenoh raises its own errors; a closing session too
+            if stop.is_set():
+                return
+        deadline = time.monotonic() + period_s
+        while not stop.is_set() and not state.wake.is_set() and time.monotonic() < deadline:
+            stop.wait(0.05)
 
 
 def _ascii_only(stream: TextIO) -> bool:
@@ -364,7 +301,7 @@ def run_monitor(daemon_config: Any, *, duration_s: float | None = None, once: bo
     from nsbc_rt.errors import ConfigError
 
     rig = getattr(daemon_config, "rig", "?")
-    restore = _no_restore
+    restore = no_restore
     try:
         keys = key_expressions(rig)
         config = zc.client_config_for(daemon_config)
@@ -383,6 +320,9 @@ def run_monitor(daemon_config: Any, *, duration_s: float | None = None, once: bo
     tty = bool(getattr(stream, "isatty", lambda: False)())
     ascii_only = _ascii_only(stream)
     drawn = False
+    asking = threading.Event()  # set: the daemon's status is no longer asked for
+    asker = threading.Thread(target=_ask_daemon, name="monitor-status", daemon=True,
+                             args=(session, f"nsbc/{rig}/cmd/status", state, asking))
     try:
         subscribers = [
             session.declare_subscriber(keys["status"],
@@ -392,13 +332,14 @@ def run_monitor(daemon_config: Any, *, duration_s: float | None = None, once: bo
             session.declare_subscriber(keys["events"],
                                        lambda s: state.on_event(s.payload.to_bytes())),
         ]
+        asker.start()
         start = time.monotonic()
         if once:
             return _once(state, stream, rig, endpoint, ascii_only, start, timeout_s, window_s)
         period = 1.0 / refresh_hz if tty else PIPE_REFRESH_S
         next_draw = start
         stop = threading.Event()
-        restore = _stop_on_signals(stop)
+        restore = stop_on_signals(stop)
         if tty:
             stream.write("\x1b[?25l")  # hide the cursor while redrawing
         while (duration_s is None or time.monotonic() - start < duration_s) and not stop.is_set():
@@ -422,49 +363,33 @@ def run_monitor(daemon_config: Any, *, duration_s: float | None = None, once: bo
         return 0
     finally:
         restore()
+        asking.set()
+        if asker.is_alive():
+            asker.join(timeout=DAEMON_TIMEOUT_S + 1.0)
         if tty and not once:
             stream.write("\x1b[?25h")
             stream.flush()
         close_session(session, undeclare=subscribers)  # bounded, even if zenoh blocks
 
 
-def _no_restore() -> None:
-    """Nothing to restore (no signal handler was installed)."""
-
-
-def _stop_on_signals(stop: threading.Event):
-    """Set ``stop`` on SIGINT and SIGTERM (main thread only); return a restorer.
-
-    The view then leaves its loop by itself, rather than by a
-    KeyboardInterrupt raised wherever the main thread happens to be (or
-    never, if a library has taken SIGINT over).
-    """
-    import signal
-
-    if threading.current_thread() is not threading.main_thread():
-        return _no_restore
-    previous = {sig: signal.signal(sig, lambda signum, frame: stop.set())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
-
-    def restore() -> None:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-    return restore
 
 
 def _once(state: MonitorState, stream: TextIO, rig: str, endpoint: str, ascii_only: bool,
           start: float, timeout_s: float, window_s: float) -> int:
-    """Wait for a status and up to a window of samples, print one block."""
+    """Wait for a status, the daemon's reply and up to a window of samples; print one
+    block."""
     first_status: float | None = None
     while True:
         now = time.monotonic()
         with state.lock:
             have_status = state.status is not None
+            have_daemon = state.daemon is not None
             span = state.window.span_s
         if have_status and first_status is None:
             first_status = now
-        if have_status and (span >= 0.98 * window_s or now - first_status > window_s + 1.0):
+        waited = now - first_status if first_status is not None else 0.0
+        if have_status and (span >= 0.98 * window_s or waited > window_s + 1.0) and (
+                have_daemon or waited > window_s + DAEMON_TIMEOUT_S + 1.0):
             break
         if now - start > timeout_s:
             break

@@ -35,11 +35,14 @@ import ipaddress
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import zenoh
 
 from nsbc_rt.errors import ConfigError
+
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (about 3 ms at start-up)
+if TYPE_CHECKING:
+    from typing import Any
 
 #: default TCP port of the daemon's listener [-]
 DEFAULT_PORT = 7447

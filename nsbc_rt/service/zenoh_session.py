@@ -8,6 +8,10 @@ re-established or is losing packets (zenoh issues #2012 and #2675: about 10 s,
 then "close operation timed out").  A Python signal handler runs only when the
 main thread is back in the interpreter, so during such a call SIGTERM waits.
 
+:func:`plain_error` turns a zenoh error into text for a user: zenoh's messages
+end with the Rust source location of the error (``at .../orchestrator.rs:447.``),
+which says nothing to an operator.
+
 Two tools keep a process's stop bounded:
 
 * :func:`close_session` closes a session on a helper thread and waits at most
@@ -21,15 +25,37 @@ Nothing here runs in the real-time loop.
 
 from __future__ import annotations
 
+import re
 import sys
 import threading
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import zenoh
 
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (about 3 ms at start-up)
+if TYPE_CHECKING:
+    from typing import Any
+
 #: how long a stopping process waits for ``Session.close`` [s]
 CLOSE_TIMEOUT_S = 3.0
+#: the Rust source location zenoh appends to its messages (`` at /root/.cargo/...rs:447.``)
+#: (patterns, compiled by :mod:`re` when an error is first shown, not at every start)
+_RUST_LOCATION = r"\s+at\s+\S+\.rs(?::\d+){1,2}\.?"
+#: zenoh's debug form of an endpoint list entry: ``Single(tcp/127.0.0.1:7447)``
+_SINGLE = r"Single\(([^()]*)\)"
+
+
+def plain_error(exc: BaseException) -> str:
+    """The text of a zenoh error without its Rust source location, on one line.
+
+    ``Unable to connect to any of [Single(tcp/127.0.0.1:7999)]!  at
+    /root/.cargo/.../orchestrator.rs:447.`` becomes ``Unable to connect to any
+    of [tcp/127.0.0.1:7999]``.  Other exceptions' texts pass through the same
+    way (one line, trailing ``.``/``!`` dropped); an empty text is the type's name.
+    """
+    text = re.sub(_SINGLE, r"\1", re.sub(_RUST_LOCATION, "", str(exc)))
+    text = " ".join(text.split()).rstrip(".! ")
+    return text or type(exc).__name__
 
 
 def close_session(session: Any, timeout_s: float = CLOSE_TIMEOUT_S,

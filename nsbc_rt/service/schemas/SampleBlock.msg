@@ -1,11 +1,13 @@
 # nsbc_rt/msg/SampleBlock, version 1: channel /nsbc/samples (message encoding cdr, XCDR1 little-endian).
 # One message holds n consecutive rows of the hard loop's sample ring (usually n = 50); every field
 # is a sequence of n float64 in sample order, in the order of nsbc_rt.rt.ring.SAMPLE_FIELDS.
-# Byte layout after the 4-byte encapsulation header (00 01 00 00), for field j = 0..17:
+# Byte layout after the 4-byte encapsulation header (00 01 00 00), for field j = 0..N_FIELDS-1 (0..18):
 #   offset j*(8 + 8n): uint32 n, 4 zero bytes, then n little-endian float64.
 # MCAP Message.sequence of a block = events consumed from the event ring when it was written.
+# MCAP log_time of a block = the wall-clock time of its first row (cycle_start_s mapped through the
+# part's metadata monotonic_to_unix_ns); time_s holds the nominal time k / fs.
 float64[] sample           # sample counter k since the start of the run [-]
-float64[] time_s           # k / fs [s]
+float64[] time_s           # nominal sample time k / fs [s]
 float64[] state            # daemon state code [-]
 float64[] reference_accel  # r_acc [m/s^2]
 float64[] reference_vel    # r_vel [m/s]
