@@ -374,11 +374,25 @@ def test_abort_always_wins_its_races_with_start(rig):
             with pytest.raises(CommandRefusedError, match="ARMED"):
                 client.request("start")
             assert client.request("status")["state"] == "LOADED"
-        # least privilege on disk: run folder 0750, its files 0640, shared memory 0600
+        # least privilege on disk: run folder 0750, its files 0640, shared memory 0600;
+        # one run that surely starts (a start may have lost every race above), so the
+        # folder holds a run's log
+        if client.request("status")["state"] != "LOADED":
+            client.request("load", payload)
+        client.request("arm")
+        client.request("start")
+        _wait_state(client, {"RUNNING", "RAMP_DOWN", "IDLE"})
+        client.request("abort")
+        _wait_state(client, {"IDLE"})
         run_dir = Path(rig.config.daemon.run_dir) / rig.config.daemon.rig
         assert run_dir.stat().st_mode & 0o777 == 0o750
-        files = [f for f in run_dir.iterdir() if f.is_file() and not f.name.startswith(".")]
-        assert any(f.suffix == ".mcap" for f in files) and files
+        deadline = time.monotonic() + 30
+        while True:   # the logger closes the run's part a moment after the run ends
+            files = [f for f in run_dir.iterdir() if f.is_file() and not f.name.startswith(".")]
+            if any(f.suffix == ".mcap" for f in files):
+                break
+            assert time.monotonic() < deadline, files
+            time.sleep(0.1)
         for f in files:
             assert f.stat().st_mode & 0o777 == 0o640, f
         for f in rig.shm:
@@ -443,7 +457,7 @@ def test_a_run_folder_that_fills_mid_run_is_a_log_fault_and_the_part_recovers(tm
             client.request("start")
             while client.request("status")["sample"] < 2.0 * fs:
                 time.sleep(0.05)
-            _fill(runs, 64 * 1024)
+            _fill(runs, 8 * 1024)  # below one chunk (0.5 s of log, ~48 KB): the next write fails
             filled_at = time.monotonic()
             while "LOG_FAULT" not in (status := client.request("status"))["faults"]:
                 assert time.monotonic() - filled_at < 5.0, status
