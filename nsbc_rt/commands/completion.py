@@ -117,26 +117,26 @@ def _function(prog: str) -> str:
     return "_" + re.sub(r"\W", "_", prog)
 
 
+def _value_flags(nodes) -> list[tuple[str, tuple]]:
+    """``(quoted "<command path> <flag>" pattern, choices)`` of every option that takes a
+    value, for the ``case "$cmdpath $prev"`` of either shell's script."""
+    return [(_quote(f"{_key(node.path)} {flag}"), tuple(option.choices or ()))
+            for node in nodes for option in node.options if option.takes_value
+            for flag in option.flags]
+
+
 def bash_script(parser: argparse.ArgumentParser) -> str:
     """The bash completion script of ``parser`` (a ``complete -F`` function)."""
     prog = parser.prog
     func = _function(prog)
     nodes = command_tree(parser)
     descend = " | ".join(_quote(_key(node.path)) for node in nodes if node.path)
-    values, files, bodies = [], [], []
+    values = [f"        {pattern}) COMPREPLY=($(compgen -W {_quote(' '.join(choices))} "
+              "-- \"$cur\")); return ;;" for pattern, choices in _value_flags(nodes) if choices]
+    files = [pattern for pattern, choices in _value_flags(nodes) if not choices]
+    bodies = []
     for node in nodes:
         key = _key(node.path)
-        for option in node.options:
-            if not option.takes_value:
-                continue
-            for flag in option.flags:
-                pattern = _quote(f"{key} {flag}")
-                if option.choices:
-                    values.append(f"        {pattern}) COMPREPLY=($(compgen -W "
-                                  f"{_quote(' '.join(option.choices))} -- \"$cur\")); "
-                                  "return ;;")
-                else:
-                    files.append(pattern)
         flags = " ".join(flag for option in node.options for flag in option.flags)
         words = " ".join([name for name, _ in node.subcommands] + list(node.choices))
         bodies.append(f"        {_quote(key)}) opts={_quote(flags)}; words={_quote(words)} ;;")
@@ -185,19 +185,12 @@ def zsh_script(parser: argparse.ArgumentParser) -> str:
     func = _function(prog)
     nodes = command_tree(parser)
     descend = "|".join(_quote(_key(node.path)) for node in nodes if node.path)
-    values, files, bodies = [], [], []
+    values = [f"    ({pattern}) compadd -- {' '.join(map(_quote, choices))}; return ;;"
+              for pattern, choices in _value_flags(nodes) if choices]
+    files = [pattern for pattern, choices in _value_flags(nodes) if not choices]
+    bodies = []
     for node in nodes:
         key = _key(node.path)
-        for option in node.options:
-            if not option.takes_value:
-                continue
-            for flag in option.flags:
-                pattern = _quote(f"{key} {flag}")
-                if option.choices:
-                    values.append(f"    ({pattern}) compadd -- "
-                                  f"{' '.join(map(_quote, option.choices))}; return ;;")
-                else:
-                    files.append(pattern)
         opts = " ".join(_described(flag, option.help) for option in node.options
                         for flag in option.flags)
         subs = " ".join([_described(name, text) for name, text in node.subcommands]
